@@ -1,0 +1,180 @@
+"""Policy and value heads: squashed Gaussian, deterministic tanh, scalar Q."""
+
+from __future__ import annotations
+
+import math
+
+import torch
+import torch.nn.functional as F
+from torch import Tensor, nn
+from torch.distributions import Normal, TanhTransform, TransformedDistribution
+
+_LOG_SQRT_2PI = 0.5 * math.log(2.0 * math.pi)
+_LOG_2 = math.log(2.0)
+ACTION_CLAMP = 1e-6
+"""Given actions are clamped to ``[-1 + ACTION_CLAMP, 1 - ACTION_CLAMP]`` before ``atanh``."""
+
+
+def tanh_log_det_jacobian(u: Tensor) -> Tensor:
+    """``log(1 - tanh(u)^2)`` written as ``2 (log 2 - u - softplus(-2u))``, stable for large |u|.
+
+    This is the formula of ``torch.distributions.TanhTransform.log_abs_det_jacobian``.
+    """
+    return 2.0 * (_LOG_2 - u - F.softplus(-2.0 * u))
+
+
+def squashed_gaussian_distribution(mu: Tensor, log_std: Tensor) -> TransformedDistribution:
+    """The library form of the policy: ``tanh(N(mu, exp(log_std)^2))``, per action dimension.
+
+    Its ``log_prob`` is per dimension (sum over the last axis for the joint density); its
+    ``rsample`` draws from the global RNG. :func:`squashed_gaussian_sample` is the same
+    distribution with an explicit generator.
+    """
+    return TransformedDistribution(Normal(mu, log_std.exp()), [TanhTransform(cache_size=1)])
+
+
+def squashed_gaussian_sample(
+    mu: Tensor,
+    log_std: Tensor,
+    deterministic: bool = False,
+    generator: torch.Generator | None = None,
+) -> tuple[Tensor, Tensor]:
+    """Reparameterised sample ``a = tanh(mu + std * eps)`` and its log-density.
+
+    ``eps`` is drawn with ``torch.randn(generator=generator)`` (the global RNG when ``generator``
+    is None) so that sampling is reproducible per stream; the log-density is the closed form
+    ``sum_k [log N(u_k; mu_k, std_k) - log(1 - tanh(u_k)^2)]``, equal to
+    ``squashed_gaussian_distribution(mu, log_std).log_prob(a).sum(-1)`` but computed from ``u``,
+    so it stays finite when ``tanh(u)`` rounds to +-1.
+
+    Args:
+        mu: ``(..., A)`` mean of the pre-tanh Gaussian.
+        log_std: ``(..., A)`` log standard deviation.
+        deterministic: Return ``tanh(mu)`` (the mode of u) with the log-density of that point.
+        generator: Optional RNG for ``eps``.
+
+    Returns:
+        ``(action (..., A) in [-1, 1], log_prob (...,))``.
+    """
+    if deterministic:
+        u = mu
+        log_normal = -log_std - _LOG_SQRT_2PI
+    else:
+        eps = torch.randn(mu.shape, generator=generator, device=mu.device, dtype=mu.dtype)
+        u = mu + log_std.exp() * eps
+        log_normal = -0.5 * eps.square() - log_std - _LOG_SQRT_2PI
+    log_prob = (log_normal - tanh_log_det_jacobian(u)).sum(dim=-1)
+    return torch.tanh(u), log_prob
+
+
+def squashed_gaussian_log_prob(mu: Tensor, log_std: Tensor, action: Tensor) -> Tensor:
+    """Log-density of given actions under ``tanh(N(mu, std^2))``, summed over action dimensions.
+
+    Actions are clamped to ``[-1 + ACTION_CLAMP, 1 - ACTION_CLAMP]`` so that ``atanh`` is finite.
+
+    Args:
+        mu: ``(..., A)``.
+        log_std: ``(..., A)``.
+        action: ``(..., A)`` in [-1, 1].
+
+    Returns:
+        ``(...,)`` log-densities.
+    """
+    a = action.clamp(-1.0 + ACTION_CLAMP, 1.0 - ACTION_CLAMP)
+    u = torch.atanh(a)
+    z = (u - mu) * torch.exp(-log_std)
+    log_normal = -0.5 * z.square() - log_std - _LOG_SQRT_2PI
+    return (log_normal - tanh_log_det_jacobian(u)).sum(dim=-1)
+
+
+class SquashedGaussianHead(nn.Module):
+    """Two linear layers for ``mu`` and ``log sigma`` of a tanh-squashed Gaussian policy.
+
+    ``log sigma`` is bounded smoothly, not hard-clamped: ``raw`` is mapped by
+    ``log_std_min + (log_std_max - log_std_min) * (tanh(raw) + 1) / 2`` so the gradient never
+    vanishes at the bound (the SpinningUp / CleanRL SAC choice).
+
+    Args:
+        in_dim: Input feature size.
+        act_dim: Action dimension A.
+        log_std_min: Lower bound of ``log sigma``.
+        log_std_max: Upper bound of ``log sigma``.
+    """
+
+    def __init__(self, in_dim: int, act_dim: int = 2, log_std_min: float = -5.0, log_std_max: float = 2.0) -> None:
+        super().__init__()
+        if not log_std_min < log_std_max:
+            raise ValueError(f"SquashedGaussianHead: need log_std_min < log_std_max, got {log_std_min}, {log_std_max}")
+        self.act_dim = act_dim
+        self.log_std_min = log_std_min
+        self.log_std_max = log_std_max
+        self.mu = nn.Linear(in_dim, act_dim)
+        self.log_std = nn.Linear(in_dim, act_dim)
+
+    def forward(self, x: Tensor) -> tuple[Tensor, Tensor]:
+        """``x (..., in_dim) -> (mu (..., A), log_std (..., A))``, log_std in [min, max]."""
+        raw = torch.tanh(self.log_std(x))
+        log_std = self.log_std_min + 0.5 * (self.log_std_max - self.log_std_min) * (raw + 1.0)
+        return self.mu(x), log_std
+
+    @staticmethod
+    def sample(
+        mu: Tensor, log_std: Tensor, deterministic: bool = False, generator: torch.Generator | None = None
+    ) -> tuple[Tensor, Tensor]:
+        """See :func:`squashed_gaussian_sample`."""
+        return squashed_gaussian_sample(mu, log_std, deterministic, generator)
+
+    @staticmethod
+    def log_prob(mu: Tensor, log_std: Tensor, action: Tensor) -> Tensor:
+        """See :func:`squashed_gaussian_log_prob`."""
+        return squashed_gaussian_log_prob(mu, log_std, action)
+
+    @staticmethod
+    def distribution(mu: Tensor, log_std: Tensor) -> TransformedDistribution:
+        """See :func:`squashed_gaussian_distribution`."""
+        return squashed_gaussian_distribution(mu, log_std)
+
+
+class DeterministicHead(nn.Module):
+    """Deterministic policy head ``tanh(W x + b)`` (DDPG / MADDPG-style learners).
+
+    Args:
+        in_dim: Input feature size.
+        act_dim: Action dimension A.
+    """
+
+    def __init__(self, in_dim: int, act_dim: int = 2) -> None:
+        super().__init__()
+        self.act_dim = act_dim
+        self.linear = nn.Linear(in_dim, act_dim)
+
+    def forward(self, x: Tensor) -> Tensor:
+        """``x (..., in_dim) -> action (..., A)`` in [-1, 1]."""
+        return torch.tanh(self.linear(x))
+
+
+def gaussian_exploration(action: Tensor, std: float | Tensor, generator: torch.Generator | None = None) -> Tensor:
+    """DDPG-style exploration: ``clip(action + std * eps, -1, 1)`` with ``eps ~ N(0, I)``.
+
+    Args:
+        action: ``(..., A)`` actions in [-1, 1].
+        std: Noise standard deviation (a float or a tensor broadcastable to ``action``).
+        generator: Optional RNG for ``eps`` (the global RNG when None).
+
+    Returns:
+        Noisy actions, same shape, clipped to [-1, 1].
+    """
+    eps = torch.randn(action.shape, generator=generator, device=action.device, dtype=action.dtype)
+    return (action + std * eps).clamp(-1.0, 1.0)
+
+
+class QHead(nn.Module):
+    """Linear layer to a scalar value per agent: ``(B, N, in_dim) -> (B, N)``."""
+
+    def __init__(self, in_dim: int) -> None:
+        super().__init__()
+        self.linear = nn.Linear(in_dim, 1)
+
+    def forward(self, x: Tensor) -> Tensor:
+        """``x (..., in_dim) -> q (...)``."""
+        return self.linear(x).squeeze(-1)

@@ -1,0 +1,214 @@
+"""Hierarchical graph attention (HGAT) and the observation encoders (SPEC section 2).
+
+Every operation is per agent or an attention over boolean masks, so one set of weights serves any
+number of UAVs N and PoIs n, and the outputs are equivariant to a consistent permutation of the
+UAVs (and their adjacencies).
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+
+import torch
+import torch.nn.functional as F
+from torch import Tensor, nn
+
+from ehcama.envs.obs import ReconObs
+
+
+class HGATLayer(nn.Module):
+    """One hierarchical graph attention layer over K entity groups.
+
+    For each group l, query entity i attends (multi-head, scaled dot product) over its neighbours
+    in group l: query ``W_q x_i``, keys ``W_k^l e_j``, values ``W_v^l e_j``. The query projection
+    ``W_q`` is shared by all groups (keys and values are per group, so each group still gets its
+    own bilinear score ``W_q^T W_k^l``). The per-group aggregates and the query entity's own
+    embedding are concatenated and mapped by a fully connected layer + ReLU to ``hidden`` units:
+    the paper replaces the group-level attention of HGAT by this FC layer.
+
+    A query whose mask row in group l is all False (e.g. no PoI in range) gets a zero aggregate
+    for that group, with zero (never NaN) gradients.
+
+    Args:
+        query_dim: Feature size q of the query entities.
+        group_dims: Feature size d_l of each entity group.
+        hidden: Output size, also the attention width (split over ``heads``).
+        heads: Number of attention heads; must divide ``hidden``.
+    """
+
+    def __init__(self, query_dim: int, group_dims: Sequence[int], hidden: int, heads: int = 4) -> None:
+        super().__init__()
+        if hidden % heads != 0:
+            raise ValueError(f"HGATLayer: hidden={hidden} must be divisible by heads={heads}")
+        if len(group_dims) == 0:
+            raise ValueError("HGATLayer: needs at least one entity group")
+        self.query_dim = query_dim
+        self.group_dims = tuple(group_dims)
+        self.hidden = hidden
+        self.heads = heads
+        self.head_dim = hidden // heads
+        self.query = nn.Linear(query_dim, hidden, bias=False)
+        self.keys = nn.ModuleList(nn.Linear(d, hidden, bias=False) for d in self.group_dims)
+        self.values = nn.ModuleList(nn.Linear(d, hidden, bias=False) for d in self.group_dims)
+        self.out = nn.Linear(query_dim + hidden * len(self.group_dims), hidden)
+        self.out_dim = hidden
+
+    def _split_heads(self, x: Tensor) -> Tensor:
+        """``(B, M, hidden) -> (B, heads, M, head_dim)``."""
+        b, m, _ = x.shape
+        return x.view(b, m, self.heads, self.head_dim).transpose(1, 2)
+
+    def _aggregate(self, q: Tensor, group: Tensor, mask: Tensor, index: int) -> Tensor:
+        """Masked attention of the queries over one group. Returns ``(B, N, hidden)``."""
+        b, heads, n, _ = q.shape
+        if group.shape[1] == 0:  # an empty group (e.g. zero PoIs): nothing to attend to
+            return q.new_zeros(b, n, self.hidden)
+        k = self._split_heads(self.keys[index](group))
+        v = self._split_heads(self.values[index](group))
+        has_neighbour = mask.any(dim=-1, keepdim=True)  # (B, N, 1)
+        # Empty rows attend to every entity (finite softmax, finite gradient) and are zeroed below.
+        safe_mask = mask | ~has_neighbour
+        attended = F.scaled_dot_product_attention(q, k, v, attn_mask=safe_mask.unsqueeze(1))
+        attended = attended.transpose(1, 2).reshape(b, n, self.hidden)
+        return torch.where(has_neighbour, attended, torch.zeros_like(attended))
+
+    def forward(self, query: Tensor, groups: Sequence[Tensor], masks: Sequence[Tensor]) -> Tensor:
+        """Attend from every query entity over its neighbours in each group.
+
+        Args:
+            query: ``(B, N, q)`` features of the query entities.
+            groups: One ``(B, M_l, d_l)`` tensor per group.
+            masks: One ``(B, N, M_l)`` bool tensor per group; True = i attends to j.
+
+        Returns:
+            ``(B, N, hidden)`` new embeddings of the query entities.
+        """
+        assert query.dim() == 3 and query.shape[-1] == self.query_dim, (
+            f"HGATLayer: query must be (B, N, {self.query_dim}), got {tuple(query.shape)}"
+        )
+        assert len(groups) == len(self.group_dims) == len(masks), (
+            f"HGATLayer: expected {len(self.group_dims)} groups and masks, "
+            f"got {len(groups)} groups and {len(masks)} masks"
+        )
+        b, n, _ = query.shape
+        q = self._split_heads(self.query(query))
+        parts = [query]
+        for index, (group, mask, dim) in enumerate(zip(groups, masks, self.group_dims, strict=True)):
+            assert group.dim() == 3 and group.shape[0] == b and group.shape[-1] == dim, (
+                f"HGATLayer: group {index} must be ({b}, M, {dim}), got {tuple(group.shape)}"
+            )
+            assert mask.dtype == torch.bool and tuple(mask.shape) == (b, n, group.shape[1]), (
+                f"HGATLayer: mask {index} must be bool ({b}, {n}, {group.shape[1]}), "
+                f"got {mask.dtype} {tuple(mask.shape)}"
+            )
+            parts.append(self._aggregate(q, group, mask, index))
+        return F.relu(self.out(torch.cat(parts, dim=-1)))
+
+
+class GraphEncoder(nn.Module):
+    """Observation encoder of EHCAMA: entity encoders, HGAT over A^O, then HGAT over A^C.
+
+    UAV and PoI local states are encoded by per-group Linear + ReLU layers to ``hidden``. HGAT
+    layer 1 (query: UAV i; groups: UAVs under ``obs_uav``, PoIs under ``obs_poi``) gives ``e'_i``.
+    With ``communication``, each UAV sends ``e'_i`` to its ``comm`` neighbours and HGAT layer 2
+    (query ``e'_i``; one group: the messages) gives ``e''_i``; the output is ``[e'_i, e''_i]``.
+
+    Args:
+        uav_dim: Size of a UAV's local state, plus that of ``uav_extra`` when one is passed.
+        poi_dim: Size of a PoI's local state.
+        hidden: Width d of every layer.
+        heads: Attention heads per HGAT layer.
+        communication: Whether to run the communication layer.
+
+    Attributes:
+        out_dim: ``2 * hidden`` with communication, else ``hidden``.
+    """
+
+    def __init__(
+        self,
+        uav_dim: int = 4,
+        poi_dim: int = 2,
+        hidden: int = 256,
+        heads: int = 4,
+        communication: bool = True,
+    ) -> None:
+        super().__init__()
+        self.uav_dim = uav_dim
+        self.poi_dim = poi_dim
+        self.communication = communication
+        self.uav_encoder = nn.Sequential(nn.Linear(uav_dim, hidden), nn.ReLU())
+        self.poi_encoder = nn.Sequential(nn.Linear(poi_dim, hidden), nn.ReLU())
+        self.observe = HGATLayer(hidden, [hidden, hidden], hidden, heads)
+        self.communicate = HGATLayer(hidden, [hidden], hidden, heads) if communication else None
+        self.out_dim = 2 * hidden if communication else hidden
+
+    def forward(self, obs: ReconObs, uav_extra: Tensor | None = None) -> Tensor:
+        """Encode a batch of graph observations.
+
+        Args:
+            obs: Graph observation (``uav (B, N, 4)``, ``poi (B, n, 2)`` and the three masks).
+            uav_extra: Optional ``(B, N, k)`` features appended to every UAV's local state (seen
+                by its observers too), e.g. the UAVs' actions for a HAMA-style critic.
+
+        Returns:
+            ``(B, N, out_dim)`` per-UAV features.
+        """
+        uav = obs.uav if uav_extra is None else torch.cat([obs.uav, uav_extra], dim=-1)
+        assert uav.shape[-1] == self.uav_dim, (
+            f"GraphEncoder: UAV features have size {uav.shape[-1]} (state + uav_extra), "
+            f"the encoder was built with uav_dim={self.uav_dim}"
+        )
+        assert obs.poi.shape[-1] == self.poi_dim, (
+            f"GraphEncoder: PoI features have size {obs.poi.shape[-1]}, expected {self.poi_dim}"
+        )
+        e_uav = self.uav_encoder(uav)
+        e_poi = self.poi_encoder(obs.poi)
+        observed = self.observe(e_uav, [e_uav, e_poi], [obs.obs_uav, obs.obs_poi])
+        if self.communicate is None:
+            return observed
+        communicated = self.communicate(observed, [observed], [obs.comm])
+        return torch.cat([observed, communicated], dim=-1)
+
+
+class FlatEncoder(nn.Module):
+    """MLP on the flat padded observation vector (methods without graphs).
+
+    Args:
+        in_dim: Size F of ``obs.flat`` plus that of ``uav_extra`` when one is passed.
+        hidden: Width of every layer.
+        layers: Number of Linear + ReLU layers (>= 1).
+
+    Attributes:
+        out_dim: ``hidden``.
+    """
+
+    def __init__(self, in_dim: int, hidden: int = 256, layers: int = 2) -> None:
+        super().__init__()
+        if layers < 1:
+            raise ValueError(f"FlatEncoder: layers must be >= 1, got {layers}")
+        self.in_dim = in_dim
+        modules: list[nn.Module] = []
+        width = in_dim
+        for _ in range(layers):
+            modules += [nn.Linear(width, hidden), nn.ReLU()]
+            width = hidden
+        self.mlp = nn.Sequential(*modules)
+        self.out_dim = hidden
+
+    def forward(self, obs: ReconObs, uav_extra: Tensor | None = None) -> Tensor:
+        """Encode ``obs.flat``.
+
+        Args:
+            obs: Observation with ``flat (B, N, F)``.
+            uav_extra: Optional ``(B, N, k)`` features appended to the flat vector.
+
+        Returns:
+            ``(B, N, hidden)`` per-UAV features.
+        """
+        if obs.flat is None:
+            raise ValueError("FlatEncoder needs obs.flat: build the env with obs_mode 'flat' or 'both'")
+        x = obs.flat if uav_extra is None else torch.cat([obs.flat, uav_extra], dim=-1)
+        assert x.shape[-1] == self.in_dim, (
+            f"FlatEncoder: input has size {x.shape[-1]} (flat + uav_extra), built with in_dim={self.in_dim}"
+        )
+        return self.mlp(x)

@@ -1,0 +1,278 @@
+"""Actor and critic: encoder -> recurrent core -> head (composition only, no learning logic).
+
+One network serves any number of UAVs: every part is per agent or an attention over masks, and
+all agents of all environments go through each layer in one batched call.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Literal
+
+import torch
+from torch import Tensor, nn
+
+from ehcama.envs.obs import ReconObs
+from ehcama.nn.core import RecurrentCore
+from ehcama.nn.heads import DeterministicHead, QHead, SquashedGaussianHead, squashed_gaussian_log_prob
+from ehcama.nn.hgat import FlatEncoder, GraphEncoder
+
+Encoder = GraphEncoder | FlatEncoder
+PolicyHead = SquashedGaussianHead | DeterministicHead
+EncoderKind = Literal["graph", "flat"]
+PolicyKind = Literal["gaussian", "deterministic"]
+
+
+@dataclass
+class ActorOut:
+    """What one actor step produces.
+
+    Attributes:
+        features: ``(B, N, core.out_dim)`` output of the recurrent core.
+        h_new: ``(B, N, hidden_size)`` next hidden state.
+        mu: ``(B, N, A)`` pre-tanh mean (Gaussian head), else None.
+        log_std: ``(B, N, A)`` bounded log standard deviation (Gaussian head), else None.
+        action: ``(B, N, A)`` action in [-1, 1] (deterministic head), else None.
+    """
+
+    features: Tensor
+    h_new: Tensor
+    mu: Tensor | None = None
+    log_std: Tensor | None = None
+    action: Tensor | None = None
+
+
+def _check_core(encoder_dim: int, core: RecurrentCore, who: str) -> None:
+    if core.in_dim != encoder_dim:
+        raise ValueError(f"{who}: core.in_dim={core.in_dim} must equal the input size {encoder_dim}")
+
+
+class Actor(nn.Module):
+    """Shared policy of all UAVs: ``encoder -> RecurrentCore -> head``.
+
+    Args:
+        encoder: :class:`GraphEncoder` or :class:`FlatEncoder`.
+        core: :class:`RecurrentCore` with ``in_dim == encoder.out_dim``.
+        head: :class:`SquashedGaussianHead` (stochastic) or :class:`DeterministicHead`.
+    """
+
+    def __init__(self, encoder: Encoder, core: RecurrentCore, head: PolicyHead) -> None:
+        super().__init__()
+        _check_core(encoder.out_dim, core, "Actor")
+        self.encoder = encoder
+        self.core = core
+        self.head = head
+
+    @property
+    def hidden_size(self) -> int:
+        """Size of the actor's hidden state ``h^pi`` (0 without recurrence)."""
+        return self.core.hidden_size
+
+    @property
+    def stochastic(self) -> bool:
+        """True for a squashed-Gaussian head."""
+        return isinstance(self.head, SquashedGaussianHead)
+
+    def initial_state(self, batch: int, num_agents: int, device: torch.device | str | None = None) -> Tensor:
+        """Zero hidden state ``(batch, num_agents, hidden_size)``."""
+        return self.core.initial_state(batch, num_agents, device)
+
+    def forward(self, obs: ReconObs, h: Tensor) -> ActorOut:
+        """One step of the policy for every UAV.
+
+        Args:
+            obs: Observation batch (``B`` envs, ``N`` UAVs).
+            h: ``(B, N, hidden_size)`` hidden state.
+
+        Returns:
+            :class:`ActorOut` with ``mu, log_std`` (Gaussian head) or ``action`` (deterministic).
+        """
+        features, h_new = self.core(self.encoder(obs), h)
+        if isinstance(self.head, SquashedGaussianHead):
+            mu, log_std = self.head(features)
+            return ActorOut(features=features, h_new=h_new, mu=mu, log_std=log_std)
+        return ActorOut(features=features, h_new=h_new, action=self.head(features))
+
+    def act(
+        self,
+        obs: ReconObs,
+        h: Tensor,
+        deterministic: bool = False,
+        generator: torch.Generator | None = None,
+    ) -> tuple[Tensor, Tensor | None, Tensor]:
+        """Choose actions.
+
+        Args:
+            obs: Observation batch.
+            h: ``(B, N, hidden_size)`` hidden state.
+            deterministic: Gaussian head: return ``tanh(mu)`` instead of a sample.
+            generator: RNG for the Gaussian sample (global RNG when None). A deterministic head
+                ignores it; its exploration noise is :func:`gaussian_exploration`, the learner's.
+
+        Returns:
+            ``(action (B, N, A) in [-1, 1], log_prob (B, N) or None for a deterministic head,
+            h_new (B, N, hidden_size))``. The Gaussian sample is reparameterised.
+        """
+        out = self(obs, h)
+        if out.action is not None:
+            return out.action, None, out.h_new
+        assert out.mu is not None and out.log_std is not None
+        action, log_prob = SquashedGaussianHead.sample(out.mu, out.log_std, deterministic, generator)
+        return action, log_prob, out.h_new
+
+    def log_prob(self, obs: ReconObs, h: Tensor, action: Tensor) -> tuple[Tensor, Tensor]:
+        """Log-density of given actions (Gaussian head only).
+
+        Args:
+            obs: Observation batch.
+            h: ``(B, N, hidden_size)`` hidden state.
+            action: ``(B, N, A)`` actions in [-1, 1].
+
+        Returns:
+            ``(log_prob (B, N), h_new (B, N, hidden_size))``.
+        """
+        out = self(obs, h)
+        if out.mu is None or out.log_std is None:
+            raise TypeError("Actor.log_prob needs a SquashedGaussianHead")
+        return squashed_gaussian_log_prob(out.mu, out.log_std, action), out.h_new
+
+
+class Critic(nn.Module):
+    """Per-UAV action value ``Q(o_i, m_i, a_i, h^Q_i)`` (SPEC section 2).
+
+    The encoder's features and a separate Linear + ReLU encoding of the UAV's own action are
+    concatenated into the recurrent core, followed by a linear layer to a scalar.
+
+    Args:
+        encoder: :class:`GraphEncoder` or :class:`FlatEncoder` (built with room for ``uav_extra``
+            when one is passed to :meth:`forward`).
+        core: :class:`RecurrentCore` with ``in_dim == encoder.out_dim + action_hidden``.
+        action_dim: Action dimension A.
+        action_hidden: Width of the action encoder.
+    """
+
+    def __init__(self, encoder: Encoder, core: RecurrentCore, action_dim: int = 2, action_hidden: int = 256) -> None:
+        super().__init__()
+        _check_core(encoder.out_dim + action_hidden, core, "Critic")
+        self.action_dim = action_dim
+        self.encoder = encoder
+        self.action_encoder = nn.Sequential(nn.Linear(action_dim, action_hidden), nn.ReLU())
+        self.core = core
+        self.q = QHead(core.out_dim)
+
+    @property
+    def hidden_size(self) -> int:
+        """Size of the critic's hidden state ``h^Q`` (0 without recurrence)."""
+        return self.core.hidden_size
+
+    def initial_state(self, batch: int, num_agents: int, device: torch.device | str | None = None) -> Tensor:
+        """Zero hidden state ``(batch, num_agents, hidden_size)``."""
+        return self.core.initial_state(batch, num_agents, device)
+
+    def forward(
+        self, obs: ReconObs, action: Tensor, h: Tensor, uav_extra: Tensor | None = None
+    ) -> tuple[Tensor, Tensor]:
+        """Q-values of every UAV.
+
+        Args:
+            obs: Observation batch (``B`` envs, ``N`` UAVs).
+            action: ``(B, N, A)`` each UAV's own action.
+            h: ``(B, N, hidden_size)`` hidden state.
+            uav_extra: Optional ``(B, N, k)`` per-UAV features for the encoder (e.g. actions of
+                the observed UAVs, HAMA).
+
+        Returns:
+            ``(q (B, N), h_new (B, N, hidden_size))``.
+        """
+        features = self.encoder(obs, uav_extra)
+        assert action.shape == (*features.shape[:2], self.action_dim), (
+            f"Critic: action must be ({features.shape[0]}, {features.shape[1]}, {self.action_dim}), "
+            f"got {tuple(action.shape)}"
+        )
+        x = torch.cat([features, self.action_encoder(action)], dim=-1)
+        out, h_new = self.core(x, h)
+        return self.q(out), h_new
+
+
+def _build_encoder(
+    kind: EncoderKind,
+    hidden: int,
+    heads: int,
+    communication: bool,
+    flat_dim: int | None,
+    uav_extra_dim: int,
+) -> Encoder:
+    if kind == "graph":
+        return GraphEncoder(uav_dim=4 + uav_extra_dim, poi_dim=2, hidden=hidden, heads=heads, communication=communication)
+    if kind == "flat":
+        if flat_dim is None:
+            raise ValueError("a flat encoder needs flat_dim (the size of obs.flat)")
+        return FlatEncoder(flat_dim + uav_extra_dim, hidden=hidden)
+    raise ValueError(f"unknown encoder kind {kind!r}; expected 'graph' or 'flat'")
+
+
+def build_actor(
+    kind: EncoderKind = "graph",
+    hidden: int = 256,
+    heads: int = 4,
+    communication: bool = True,
+    recurrent: bool = True,
+    policy: PolicyKind = "gaussian",
+    flat_dim: int | None = None,
+    act_dim: int = 2,
+) -> Actor:
+    """Build a shared actor.
+
+    Args:
+        kind: "graph" (HGAT encoder on the graph observation) or "flat" (MLP on ``obs.flat``).
+        hidden: Width d of every layer.
+        heads: Attention heads per HGAT layer (graph only).
+        communication: Add the communication HGAT layer (graph only).
+        recurrent: GRU core, or Linear + ReLU without memory.
+        policy: "gaussian" (squashed Gaussian) or "deterministic" (tanh).
+        flat_dim: Size of ``obs.flat`` (flat only).
+        act_dim: Action dimension.
+
+    Returns:
+        The :class:`Actor`.
+    """
+    encoder = _build_encoder(kind, hidden, heads, communication, flat_dim, 0)
+    core = RecurrentCore(encoder.out_dim, hidden, recurrent)
+    head: PolicyHead
+    if policy == "gaussian":
+        head = SquashedGaussianHead(core.out_dim, act_dim)
+    elif policy == "deterministic":
+        head = DeterministicHead(core.out_dim, act_dim)
+    else:
+        raise ValueError(f"unknown policy {policy!r}; expected 'gaussian' or 'deterministic'")
+    return Actor(encoder, core, head)
+
+
+def build_critic(
+    kind: EncoderKind = "graph",
+    hidden: int = 256,
+    heads: int = 4,
+    communication: bool = True,
+    recurrent: bool = True,
+    flat_dim: int | None = None,
+    uav_extra_dim: int = 0,
+    act_dim: int = 2,
+) -> Critic:
+    """Build a shared critic (build it twice, with separate parameters, for twin critics).
+
+    Args:
+        kind: "graph" or "flat".
+        hidden: Width d of every layer, the action encoder included.
+        heads: Attention heads per HGAT layer (graph only).
+        communication: Add the communication HGAT layer (graph only).
+        recurrent: GRU core, or Linear + ReLU without memory.
+        flat_dim: Size of ``obs.flat`` (flat only).
+        uav_extra_dim: Size k of the ``uav_extra`` passed to :meth:`Critic.forward` (0: none).
+        act_dim: Action dimension.
+
+    Returns:
+        The :class:`Critic`.
+    """
+    encoder = _build_encoder(kind, hidden, heads, communication, flat_dim, uav_extra_dim)
+    core = RecurrentCore(encoder.out_dim + hidden, hidden, recurrent)
+    return Critic(encoder, core, action_dim=act_dim, action_hidden=hidden)
