@@ -263,38 +263,39 @@ class GraphReplayBuffer:
                 f"GraphReplayBuffer.add: an episode reached the horizon T={self.horizon} without done=True"
             )
 
+        done_envs = done.nonzero().squeeze(1)
+        k = done_envs.numel()
+        if k:  # validate before writing anything, so a rejected call leaves the buffer unchanged
+            if final_obs is None or final_hidden is None:
+                raise ValueError(
+                    "GraphReplayBuffer.add: final_obs and final_hidden are required when an env is done"
+                )
+            if final_obs.batch_size == B and k != B:
+                final_obs = final_obs[done_envs]
+                final_hidden = {key: h[done_envs] for key, h in final_hidden.items()}
+            self._check_obs("final_obs", final_obs, k)
+            final_hidden = self._check_hidden("final_hidden", final_hidden, k)
+
         store = self._store
         store["action"][slot, step] = action.to(self.device, torch.float32)
         store["reward"][slot, step] = reward.to(self.device, torch.float32)
         self._write_row(slot, nxt, next_obs, next_hidden)
         self._rows[slot] = nxt + 1
         self._step = nxt
-
-        done_envs = done.nonzero().squeeze(1)
-        k = done_envs.numel()
-        if k == 0:
-            return
-        if final_obs is None or final_hidden is None:
-            raise ValueError("GraphReplayBuffer.add: final_obs and final_hidden are required when an env is done")
-        if final_obs.batch_size == B and k != B:
-            final_obs = final_obs[done_envs]
-            final_hidden = {key: h[done_envs] for key, h in final_hidden.items()}
-        self._check_obs("final_obs", final_obs, k)
-        final_hidden = self._check_hidden("final_hidden", final_hidden, k)
-        # The terminal row replaces the new episode's first observation written above.
-        self._write_row(slot[done_envs], nxt[done_envs], final_obs, final_hidden)
-        self._begin_episodes(
-            done_envs, next_obs[done_envs], {key: h[done_envs] for key, h in next_hidden.items()}
-        )
+        if k:
+            # The terminal row replaces the new episode's first observation written above.
+            self._write_row(slot[done_envs], nxt[done_envs], final_obs, final_hidden)  # type: ignore[arg-type]
+            self._begin_episodes(
+                done_envs, next_obs[done_envs], {key: h[done_envs] for key, h in next_hidden.items()}
+            )
 
     def _begin_episodes(self, envs: Tensor, obs: ReconObs, hidden: Mapping[str, Tensor]) -> None:
         """Give each env of ``envs`` (ascending) a fresh slot and write its first row."""
         new = self._allocate(envs)
-        self._rows[new] = 0  # invalidate the overwritten episode before writing
         self._store["poi"][new] = obs.poi.to(self.device, torch.float32)
         zero = torch.zeros_like(new)
         self._write_row(new, zero, obs, hidden)
-        self._rows[new] = 1
+        self._rows[new] = 1  # invalidates the rows of the episode that held the slot
         self._slot[envs] = new
         self._step[envs] = 0
 
@@ -441,8 +442,7 @@ class GraphReplayBuffer:
     # ------------------------------------------------------------------ checkpoints
 
     def _config(self) -> dict[str, Any]:
-        return {
-            "capacity": self.capacity,
+        return {  # capacity last: it follows from the horizon
             "num_envs": self.num_envs,
             "num_uavs": self.num_uavs,
             "num_pois": self.num_pois,
@@ -451,6 +451,7 @@ class GraphReplayBuffer:
             "graphs": int(self.graphs),
             "flat_dim": self.flat_dim or 0,
             "hidden_sizes": dict(self.hidden_sizes),
+            "capacity": self.capacity,
         }
 
     def state_dict(self) -> dict[str, Any]:

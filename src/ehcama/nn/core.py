@@ -29,7 +29,9 @@ class RecurrentCore(nn.Module):
         self.hidden_size = hidden if recurrent else 0
         self.out_dim = hidden
 
-    def initial_state(self, batch: int, num_agents: int, device: torch.device | str | None = None) -> Tensor:
+    def initial_state(
+        self, batch: int, num_agents: int, device: torch.device | str | None = None
+    ) -> Tensor:
         """Zero hidden state ``(batch, num_agents, hidden_size)`` (episode start)."""
         return torch.zeros(batch, num_agents, self.hidden_size, device=device)
 

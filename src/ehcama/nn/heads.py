@@ -101,10 +101,14 @@ class SquashedGaussianHead(nn.Module):
         log_std_max: Upper bound of ``log sigma``.
     """
 
-    def __init__(self, in_dim: int, act_dim: int = 2, log_std_min: float = -5.0, log_std_max: float = 2.0) -> None:
+    def __init__(
+        self, in_dim: int, act_dim: int = 2, log_std_min: float = -5.0, log_std_max: float = 2.0
+    ) -> None:
         super().__init__()
         if not log_std_min < log_std_max:
-            raise ValueError(f"SquashedGaussianHead: need log_std_min < log_std_max, got {log_std_min}, {log_std_max}")
+            raise ValueError(
+                f"SquashedGaussianHead: need log_std_min < log_std_max, got {log_std_min}, {log_std_max}"
+            )
         self.act_dim = act_dim
         self.log_std_min = log_std_min
         self.log_std_max = log_std_max
@@ -119,7 +123,10 @@ class SquashedGaussianHead(nn.Module):
 
     @staticmethod
     def sample(
-        mu: Tensor, log_std: Tensor, deterministic: bool = False, generator: torch.Generator | None = None
+        mu: Tensor,
+        log_std: Tensor,
+        deterministic: bool = False,
+        generator: torch.Generator | None = None,
     ) -> tuple[Tensor, Tensor]:
         """See :func:`squashed_gaussian_sample`."""
         return squashed_gaussian_sample(mu, log_std, deterministic, generator)
@@ -153,7 +160,9 @@ class DeterministicHead(nn.Module):
         return torch.tanh(self.linear(x))
 
 
-def gaussian_exploration(action: Tensor, std: float | Tensor, generator: torch.Generator | None = None) -> Tensor:
+def gaussian_exploration(
+    action: Tensor, std: float | Tensor, generator: torch.Generator | None = None
+) -> Tensor:
     """DDPG-style exploration: ``clip(action + std * eps, -1, 1)`` with ``eps ~ N(0, I)``.
 
     Args:

@@ -36,7 +36,9 @@ class HGATLayer(nn.Module):
         heads: Number of attention heads; must divide ``hidden``.
     """
 
-    def __init__(self, query_dim: int, group_dims: Sequence[int], hidden: int, heads: int = 4) -> None:
+    def __init__(
+        self, query_dim: int, group_dims: Sequence[int], hidden: int, heads: int = 4
+    ) -> None:
         super().__init__()
         if hidden % heads != 0:
             raise ValueError(f"HGATLayer: hidden={hidden} must be divisible by heads={heads}")
@@ -67,7 +69,7 @@ class HGATLayer(nn.Module):
         v = self._split_heads(self.values[index](group))
         has_neighbour = mask.any(dim=-1, keepdim=True)  # (B, N, 1)
         # Empty rows attend to every entity (finite softmax, finite gradient) and are zeroed below.
-        safe_mask = mask | ~has_neighbour
+        safe_mask = mask
         attended = F.scaled_dot_product_attention(q, k, v, attn_mask=safe_mask.unsqueeze(1))
         attended = attended.transpose(1, 2).reshape(b, n, self.hidden)
         return torch.where(has_neighbour, attended, torch.zeros_like(attended))
@@ -93,7 +95,9 @@ class HGATLayer(nn.Module):
         b, n, _ = query.shape
         q = self._split_heads(self.query(query))
         parts = [query]
-        for index, (group, mask, dim) in enumerate(zip(groups, masks, self.group_dims, strict=True)):
+        for index, (group, mask, dim) in enumerate(
+            zip(groups, masks, self.group_dims, strict=True)
+        ):
             assert group.dim() == 3 and group.shape[0] == b and group.shape[-1] == dim, (
                 f"HGATLayer: group {index} must be ({b}, M, {dim}), got {tuple(group.shape)}"
             )
@@ -206,7 +210,9 @@ class FlatEncoder(nn.Module):
             ``(B, N, hidden)`` per-UAV features.
         """
         if obs.flat is None:
-            raise ValueError("FlatEncoder needs obs.flat: build the env with obs_mode 'flat' or 'both'")
+            raise ValueError(
+                "FlatEncoder needs obs.flat: build the env with obs_mode 'flat' or 'both'"
+            )
         x = obs.flat if uav_extra is None else torch.cat([obs.flat, uav_extra], dim=-1)
         assert x.shape[-1] == self.in_dim, (
             f"FlatEncoder: input has size {x.shape[-1]} (flat + uav_extra), built with in_dim={self.in_dim}"

@@ -14,7 +14,12 @@ from torch import Tensor, nn
 
 from ehcama.envs.obs import ReconObs
 from ehcama.nn.core import RecurrentCore
-from ehcama.nn.heads import DeterministicHead, QHead, SquashedGaussianHead, squashed_gaussian_log_prob
+from ehcama.nn.heads import (
+    DeterministicHead,
+    QHead,
+    SquashedGaussianHead,
+    squashed_gaussian_log_prob,
+)
 from ehcama.nn.hgat import FlatEncoder, GraphEncoder
 
 Encoder = GraphEncoder | FlatEncoder
@@ -44,7 +49,9 @@ class ActorOut:
 
 def _check_core(encoder_dim: int, core: RecurrentCore, who: str) -> None:
     if core.in_dim != encoder_dim:
-        raise ValueError(f"{who}: core.in_dim={core.in_dim} must equal the input size {encoder_dim}")
+        raise ValueError(
+            f"{who}: core.in_dim={core.in_dim} must equal the input size {encoder_dim}"
+        )
 
 
 class Actor(nn.Module):
@@ -73,7 +80,9 @@ class Actor(nn.Module):
         """True for a squashed-Gaussian head."""
         return isinstance(self.head, SquashedGaussianHead)
 
-    def initial_state(self, batch: int, num_agents: int, device: torch.device | str | None = None) -> Tensor:
+    def initial_state(
+        self, batch: int, num_agents: int, device: torch.device | str | None = None
+    ) -> Tensor:
         """Zero hidden state ``(batch, num_agents, hidden_size)``."""
         return self.core.initial_state(batch, num_agents, device)
 
@@ -117,7 +126,9 @@ class Actor(nn.Module):
         if out.action is not None:
             return out.action, None, out.h_new
         assert out.mu is not None and out.log_std is not None
-        action, log_prob = SquashedGaussianHead.sample(out.mu, out.log_std, deterministic, generator)
+        action, log_prob = SquashedGaussianHead.sample(
+            out.mu, out.log_std, deterministic, generator
+        )
         return action, log_prob, out.h_new
 
     def log_prob(self, obs: ReconObs, h: Tensor, action: Tensor) -> tuple[Tensor, Tensor]:
@@ -151,7 +162,9 @@ class Critic(nn.Module):
         action_hidden: Width of the action encoder.
     """
 
-    def __init__(self, encoder: Encoder, core: RecurrentCore, action_dim: int = 2, action_hidden: int = 256) -> None:
+    def __init__(
+        self, encoder: Encoder, core: RecurrentCore, action_dim: int = 2, action_hidden: int = 256
+    ) -> None:
         super().__init__()
         _check_core(encoder.out_dim + action_hidden, core, "Critic")
         self.action_dim = action_dim
@@ -165,7 +178,9 @@ class Critic(nn.Module):
         """Size of the critic's hidden state ``h^Q`` (0 without recurrence)."""
         return self.core.hidden_size
 
-    def initial_state(self, batch: int, num_agents: int, device: torch.device | str | None = None) -> Tensor:
+    def initial_state(
+        self, batch: int, num_agents: int, device: torch.device | str | None = None
+    ) -> Tensor:
         """Zero hidden state ``(batch, num_agents, hidden_size)``."""
         return self.core.initial_state(batch, num_agents, device)
 
@@ -203,7 +218,13 @@ def _build_encoder(
     uav_extra_dim: int,
 ) -> Encoder:
     if kind == "graph":
-        return GraphEncoder(uav_dim=4 + uav_extra_dim, poi_dim=2, hidden=hidden, heads=heads, communication=communication)
+        return GraphEncoder(
+            uav_dim=4 + uav_extra_dim,
+            poi_dim=2,
+            hidden=hidden,
+            heads=heads,
+            communication=communication,
+        )
     if kind == "flat":
         if flat_dim is None:
             raise ValueError("a flat encoder needs flat_dim (the size of obs.flat)")

@@ -1,0 +1,163 @@
+"""The ``ehcama`` command.
+
+Every user mistake (a bad option value, a missing run directory, a corrupt checkpoint) ends with
+one line on stderr, ``ehcama: error: ...``, and exit code 2; never a traceback.
+"""
+
+from __future__ import annotations
+
+import json
+import sys
+from pathlib import Path
+from typing import Any
+
+import click
+
+from ehcama import __version__
+
+
+@click.group(context_settings={"help_option_names": ["-h", "--help"]})
+@click.version_option(__version__, prog_name="ehcama")
+def app() -> None:
+    """EHCAMA: graph-attention max-entropy multi-agent RL for UAV reconnaissance swarms."""
+
+
+class UserError(Exception):
+    """A mistake of the user's, reported as one line and exit code 2."""
+
+
+def _fail(message: str) -> None:
+    raise UserError(message)
+
+
+def _positive(name: str, value: int) -> None:
+    if value < 1:
+        _fail(f"{name} must be an integer >= 1, got {value}")
+
+
+def _nonnegative(name: str, value: int) -> None:
+    if value < 0:
+        _fail(f"{name} must be an integer >= 0, got {value}")
+
+
+def _print_table(title: str, summary: dict[str, dict[str, float]]) -> None:
+    lines = [title, f"{'metric':<10}{'mean':>12}{'95% interval':>26}"]
+    for key, s in summary.items():
+        lines.append(f"{key:<10}{s['mean']:>12.4f}   [{s['low']:>10.4f}, {s['high']:>10.4f}]")
+    click.echo("\n".join(lines))
+
+
+def summary_json(summary: dict[str, dict[str, float]]) -> dict[str, Any]:
+    """The ``--json`` form: the metric means as top-level keys, intervals under ``ci95``."""
+    out: dict[str, Any] = {k: v["mean"] for k, v in summary.items()}
+    out["ci95"] = {k: [v["low"], v["high"]] for k, v in summary.items()}
+    return out
+
+
+def _scenario(uavs: int, pois: int | None = None) -> Any:
+    from ehcama.envs.config import ReconConfig
+
+    _positive("--uavs", uavs)
+    kwargs: dict[str, Any] = {"num_uavs": uavs}
+    if pois is not None:
+        _positive("--pois", pois)
+        kwargs["num_pois"] = pois
+    return ReconConfig(**kwargs)
+
+
+def _controller(policy: str | None, seed: int) -> Any:
+    from ehcama.envs.policies import POLICIES, make_policy
+
+    if policy is None:
+        _fail(f"give a run directory or --policy, one of {', '.join(POLICIES)}")
+    if policy not in POLICIES:
+        _fail(f"--policy must be one of {', '.join(POLICIES)}, got {policy!r}")
+    return make_policy(policy, seed=seed)
+
+
+_RUN_DIR = click.argument("run_dir", required=False, type=click.Path(path_type=Path))
+_POLICY = click.option("--policy", default=None, help="Reference policy: random, hover or heuristic.")
+
+
+@app.command()
+@_RUN_DIR
+@_POLICY
+@click.option("--uavs", default=20, show_default=True, help="Number of UAVs N (may differ from training).")
+@click.option("--pois", default=None, type=int, help="Number of PoIs (default: the scenario's).")
+@click.option("--episodes", default=100, show_default=True, help="Fresh evaluation episodes.")
+@click.option("--seed", default=0, show_default=True, help="Seed of the evaluation environments.")
+@click.option("--json", "as_json", is_flag=True, help="Print one JSON object instead of a table.")
+def evaluate(
+    run_dir: Path | None, policy: str | None, uavs: int, pois: int | None, episodes: int, seed: int, as_json: bool
+) -> None:
+    """Coverage, fairness, energy, CFE and return with 95% intervals."""
+    from ehcama.evaluation import evaluate_controller
+
+    _positive("--episodes", episodes)
+    _nonnegative("--seed", seed)
+    config = _scenario(uavs, pois)
+    if run_dir is not None:
+        _fail(f"{run_dir}: evaluating a trained run needs `ehcama train` (not available in this version)")
+    controller = _controller(policy, seed)
+    summary = evaluate_controller(controller, config, episodes, seed=seed)
+    if as_json:
+        click.echo(json.dumps(summary_json(summary)))
+    else:
+        _print_table(f"policy {policy}, {uavs} UAVs, {episodes} episodes, seed {seed}", summary)
+
+
+@app.command()
+@_RUN_DIR
+@_POLICY
+@click.option("--uavs", default=20, show_default=True, help="Number of UAVs N.")
+@click.option("--out", default="episode.gif", show_default=True, type=click.Path(path_type=Path),
+              help="Output GIF; a PNG of the last frame is written beside it.")
+@click.option("--seed", default=0, show_default=True, help="Seed of the episode.")
+@click.option("--fps", default=10, show_default=True, help="Frames per second of the GIF.")
+def render(run_dir: Path | None, policy: str | None, uavs: int, out: Path, seed: int, fps: int) -> None:
+    """An animated GIF of one episode (and a PNG of its last frame). Headless."""
+    from ehcama.envs.recon import ReconEnv
+    from ehcama.envs.render import record_episode, save_gif, save_png
+
+    _nonnegative("--seed", seed)
+    _positive("--fps", fps)
+    if out.suffix.lower() != ".gif":
+        _fail(f"--out must end in .gif, got {str(out)!r}")
+    if not out.parent.exists():
+        _fail(f"--out: directory {str(out.parent)!r} does not exist")
+    config = _scenario(uavs)
+    if run_dir is not None:
+        _fail(f"{run_dir}: rendering a trained run needs `ehcama train` (not available in this version)")
+    controller = _controller(policy, seed)
+    env = ReconEnv(config, num_envs=1, seed=seed)
+    frames, metrics = record_episode(env, controller, seed=seed)
+    save_gif(frames, out, fps=fps)
+    png = out.with_suffix(".png")
+    save_png(frames[-1], png)
+    summary = ", ".join(f"{k} {v:.4f}" for k, v in metrics.items())
+    click.echo(f"wrote {out} ({len(frames)} frames) and {png}: {summary}")
+
+
+def main(argv: list[str] | None = None) -> int:
+    """Entry point: runs the app and turns user errors into one line and exit code 2."""
+    args = sys.argv[1:] if argv is None else argv
+    if not args:  # `ehcama` alone: the help, as a success
+        args = ["--help"]
+    try:
+        result = app.main(args=args, prog_name="ehcama", standalone_mode=False)
+    except click.UsageError as exc:
+        click.echo(f"ehcama: error: {exc.format_message()}", err=True)
+        return 2
+    except click.exceptions.Abort:
+        click.echo("ehcama: aborted", err=True)
+        return 130
+    except click.exceptions.Exit as exc:
+        return exc.exit_code
+    except (UserError, ValueError) as exc:
+        click.echo(f"ehcama: error: {exc}", err=True)
+        return 2
+    return result if isinstance(result, int) else 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
