@@ -69,7 +69,7 @@ class HGATLayer(nn.Module):
         v = self._split_heads(self.values[index](group))
         has_neighbour = mask.any(dim=-1, keepdim=True)  # (B, N, 1)
         # Empty rows attend to every entity (finite softmax, finite gradient) and are zeroed below.
-        safe_mask = mask
+        safe_mask = mask | ~has_neighbour
         attended = F.scaled_dot_product_attention(q, k, v, attn_mask=safe_mask.unsqueeze(1))
         attended = attended.transpose(1, 2).reshape(b, n, self.hidden)
         return torch.where(has_neighbour, attended, torch.zeros_like(attended))
