@@ -1,0 +1,79 @@
+"""Environment throughput: env-steps/s and UAV-steps/s, against the pairwise-distance floor.
+
+For each (num_envs, N) the step runs with random actions and observation graphs built; the
+floor is the time of the two pairwise distance computations of the same sizes (UAV-UAV and
+UAV-PoI), the least any step that builds the graphs must do. Figures are medians of repeats.
+
+    python benchmarks/env_throughput.py [--device cpu|cuda|auto] [--repeats 7]
+"""
+
+from __future__ import annotations
+
+import argparse
+import statistics
+import time
+
+import torch
+
+from ehcama.envs import ReconConfig, ReconEnv, resolve_device
+from ehcama.envs.recon import pairwise_sq_dist
+
+
+def _sync(device: torch.device) -> None:
+    if device.type == "cuda":
+        torch.cuda.synchronize()
+
+
+def median_time(fn, steps: int, repeats: int, device: torch.device) -> float:
+    """Median over repeats of the seconds per call of ``fn``."""
+    fn()
+    times = []
+    for _ in range(repeats):
+        _sync(device)
+        t0 = time.perf_counter()
+        for _ in range(steps):
+            fn()
+        _sync(device)
+        times.append((time.perf_counter() - t0) / steps)
+    return statistics.median(times)
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--device", default="cpu")
+    parser.add_argument("--repeats", type=int, default=7)
+    parser.add_argument("--obs-mode", default="graph", choices=["graph", "flat", "both"])
+    args = parser.parse_args()
+    device = resolve_device(args.device)
+    print(f"device {device}, torch {torch.__version__}, threads {torch.get_num_threads()}, obs {args.obs_mode}")
+    print(f"{'envs':>6} {'N':>5} {'env-steps/s':>13} {'UAV-steps/s':>13} {'step ms':>9} {'floor ms':>9} {'step/floor':>11}")
+    for num_envs in (1, 64, 1024):
+        for num_uavs in (20, 100):
+            cfg = ReconConfig(num_uavs=num_uavs)
+            env = ReconEnv(cfg, num_envs=num_envs, device=device, seed=0, obs_mode=args.obs_mode)
+            env.reset()
+            gen = torch.Generator(device=device).manual_seed(0)
+            actions = [torch.rand(num_envs, num_uavs, 2, generator=gen, device=device) * 2 - 1 for _ in range(8)]
+            i = [0]
+
+            def step(env=env, actions=actions, i=i) -> None:
+                env.step(actions[i[0] % 8])
+                i[0] += 1
+
+            steps = max(5, min(200, 20000 // (num_envs * max(1, num_uavs // 20))))
+            t_step = median_time(step, steps, args.repeats, device)
+            pos, pois = env.uav_pos, env.poi_pos
+
+            def floor(pos=pos, pois=pois) -> None:
+                pairwise_sq_dist(pos, pos)
+                pairwise_sq_dist(pos, pois)
+
+            t_floor = median_time(floor, steps, args.repeats, device)
+            print(
+                f"{num_envs:>6} {num_uavs:>5} {num_envs / t_step:>13,.0f} {num_envs * num_uavs / t_step:>13,.0f} "
+                f"{t_step * 1e3:>9.3f} {t_floor * 1e3:>9.3f} {t_step / t_floor:>11.1f}"
+            )
+
+
+if __name__ == "__main__":
+    main()
