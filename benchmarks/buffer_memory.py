@@ -4,6 +4,11 @@ Usage: ``python benchmarks/buffer_memory.py [--capacity 2000] [--num-envs 4] [--
 
 Bytes per timeslot do not depend on the capacity (up to the per-episode PoI row and the
 bookkeeping), so a small capacity keeps the benchmark's memory small.
+
+On CPU, sample() time is mostly first-touch page faults of its freshly allocated float32 outputs:
+glibc returns large blocks to the OS, and the float16 -> float32 conversion allocates twice. Run
+with ``MALLOC_MMAP_THRESHOLD_=1000000000 MALLOC_TRIM_THRESHOLD_=1000000000`` to see the copy cost
+alone. Timings are noisy on a shared machine; compare rows from the same run.
 """
 
 from __future__ import annotations
@@ -41,7 +46,9 @@ def median_us(fn, repeats: int) -> float:
 
 def measure(n_uav: int, dtype: torch.dtype, capacity: int, num_envs: int, repeats: int) -> dict:
     g = torch.Generator().manual_seed(0)
-    buf = GraphReplayBuffer(capacity, num_envs, n_uav, NUM_POIS, HORIZON, HIDDEN, hidden_dtype=dtype)
+    buf = GraphReplayBuffer(
+        capacity, num_envs, n_uav, NUM_POIS, HORIZON, HIDDEN, hidden_dtype=dtype
+    )
     obs = random_obs(num_envs, n_uav, g)
     hidden = {k: torch.rand(num_envs, n_uav, h, generator=g) * 2 - 1 for k, h in HIDDEN.items()}
     action = torch.rand(num_envs, n_uav, 2, generator=g)
@@ -71,8 +78,10 @@ def main() -> None:
     parser.add_argument("--repeats", type=int, default=50)
     args = parser.parse_args()
     torch.set_num_threads(1)
-    print(f"n={NUM_POIS} PoIs, T={HORIZON}, hidden {HIDDEN}, capacity {args.capacity}, "
-          f"B={args.num_envs} envs per add(), torch {torch.__version__}, 1 thread")
+    print(
+        f"n={NUM_POIS} PoIs, T={HORIZON}, hidden {HIDDEN}, capacity {args.capacity}, "
+        f"B={args.num_envs} envs per add(), torch {torch.__version__}, 1 thread"
+    )
     header = f"{'N':>4} {'hidden':>8} {'bytes/slot':>11} {'naive f32':>11} {'ratio':>6} {'add() us':>9} {'sample(128) us':>15}"
     print(header)
     print("-" * len(header))
@@ -80,8 +89,10 @@ def main() -> None:
         for dtype in (torch.float16, torch.float32):
             r = measure(n_uav, dtype, args.capacity, args.num_envs, args.repeats)
             name = str(dtype).removeprefix("torch.")
-            print(f"{n_uav:>4} {name:>8} {r['ours']:>11,.0f} {r['naive']:>11,} {r['ratio']:>6.1%} "
-                  f"{r['add']:>9,.0f} {r['sample']:>15,.0f}")
+            print(
+                f"{n_uav:>4} {name:>8} {r['ours']:>11,.0f} {r['naive']:>11,} {r['ratio']:>6.1%} "
+                f"{r['add']:>9,.0f} {r['sample']:>15,.0f}"
+            )
 
 
 if __name__ == "__main__":

@@ -29,7 +29,10 @@ def random_obs(g: torch.Generator, b: int = B, poi: torch.Tensor | None = None) 
 
 
 def random_hidden(g: torch.Generator, b: int = B, zero: bool = False) -> dict[str, torch.Tensor]:
-    return {k: (torch.zeros(b, N, h) if zero else torch.rand(b, N, h, generator=g) * 2 - 1) for k, h in HIDDEN.items()}
+    return {
+        k: (torch.zeros(b, N, h) if zero else torch.rand(b, N, h, generator=g) * 2 - 1)
+        for k, h in HIDDEN.items()
+    }
 
 
 def make_buffer(capacity: int = 100, **kwargs) -> GraphReplayBuffer:
@@ -37,7 +40,12 @@ def make_buffer(capacity: int = 100, **kwargs) -> GraphReplayBuffer:
     return GraphReplayBuffer(capacity, B, N, n, T, HIDDEN, **kwargs)
 
 
-def feed(buf: GraphReplayBuffer, steps: int, seed: int = 0, early_done: dict[int, list[int]] | None = None):
+def feed(
+    buf: GraphReplayBuffer,
+    steps: int,
+    seed: int = 0,
+    early_done: dict[int, list[int]] | None = None,
+):
     """Run a synthetic auto-resetting stream; return the reference transitions with episode ids.
 
     ``early_done[step]`` lists envs reset before the horizon at that step.
@@ -55,7 +63,9 @@ def feed(buf: GraphReplayBuffer, steps: int, seed: int = 0, early_done: dict[int
         reward = torch.randn(B, N, generator=g)
         post_obs = random_obs(g, poi=obs.poi)  # PoIs stay put within an episode
         post_hidden = random_hidden(g)
-        done = torch.tensor([t[e] + 1 == T or e in (early_done or {}).get(step, []) for e in range(B)])
+        done = torch.tensor(
+            [t[e] + 1 == T or e in (early_done or {}).get(step, []) for e in range(B)]
+        )
         reset_obs = random_obs(g)
         next_obs = reset_obs.where(done, post_obs)  # auto-reset: the new episode where done
         zero = random_hidden(g, zero=True)
@@ -74,7 +84,15 @@ def feed(buf: GraphReplayBuffer, steps: int, seed: int = 0, early_done: dict[int
                     "last": bool(done[e]),
                 }
             )
-        buf.add(action, reward, next_obs, next_hidden, done, final_obs=post_obs, final_hidden=post_hidden)
+        buf.add(
+            action,
+            reward,
+            next_obs,
+            next_hidden,
+            done,
+            final_obs=post_obs,
+            final_hidden=post_hidden,
+        )
         for e in range(B):
             if done[e]:
                 episode[e], next_id, t[e] = next_id, next_id + 1, 0
@@ -103,7 +121,9 @@ def match(batch: ReplayBatch, ref: list[dict], hidden_atol: float) -> list[dict]
         for k in HIDDEN:
             assert batch.hidden[k].dtype == torch.float32
             torch.testing.assert_close(batch.hidden[k][i], r["hidden"][k], atol=hidden_atol, rtol=0)
-            torch.testing.assert_close(batch.next_hidden[k][i], r["next_hidden"][k], atol=hidden_atol, rtol=0)
+            torch.testing.assert_close(
+                batch.next_hidden[k][i], r["next_hidden"][k], atol=hidden_atol, rtol=0
+            )
         found.append(r)
     return found
 
@@ -140,7 +160,7 @@ def test_episode_end_successor_is_final_obs_and_hidden():
     last = batch.step == T - 1
     assert int(last.sum()) == 2 * B
     found = match(batch, ref, 0.0)
-    assert all(r["last"] for r, is_last in zip(found, last.tolist()) if is_last)
+    assert all(r["last"] for r, is_last in zip(found, last.tolist(), strict=True) if is_last)
     # the successor of the last step is the terminal observation, not the next episode's start
     first_uavs = {tuple(r["obs"].uav.flatten().tolist()) for r in ref if r["t"] == 0}
     for i in last.nonzero().flatten().tolist():
@@ -233,7 +253,9 @@ def test_optional_fields_and_memory():
     no_rnn = GraphReplayBuffer(100, B, N, n, T, {"actor": 0})
     g = torch.Generator().manual_seed(0)
     no_rnn.start(random_obs(g), {})
-    no_rnn.add(torch.zeros(B, N, 2), torch.zeros(B, N), random_obs(g), {}, torch.zeros(B, dtype=torch.bool))
+    no_rnn.add(
+        torch.zeros(B, N, 2), torch.zeros(B, N), random_obs(g), {}, torch.zeros(B, dtype=torch.bool)
+    )
     batch = no_rnn.sample(2)
     assert batch.obs.flat is None and batch.hidden["actor"].shape == (2, N, 0)
     assert flat_only.nbytes() < make_buffer().nbytes()
@@ -257,7 +279,14 @@ def test_optional_fields_and_memory():
     ],
 )
 def test_bad_constructor_args(kwargs, field):
-    args = {"capacity": 100, "num_envs": B, "num_uavs": N, "num_pois": n, "horizon": T, "hidden_sizes": HIDDEN}
+    args = {
+        "capacity": 100,
+        "num_envs": B,
+        "num_uavs": N,
+        "num_pois": n,
+        "horizon": T,
+        "hidden_sizes": HIDDEN,
+    }
     args.update(kwargs)
     with pytest.raises(ValueError, match=field):
         GraphReplayBuffer(**args)

@@ -98,6 +98,16 @@ class ReplayBatch:
         return self.action.shape[0]
 
 
+# Rows are addressed by flat index ``slot * rows_per_slot + row``: index_select / index_copy_ on
+# the (slot, row)-flattened view are several times faster on CPU than 2-D advanced indexing.
+def _take(storage: Tensor, index: Tensor) -> Tensor:
+    return storage.flatten(0, 1).index_select(0, index)
+
+
+def _put(storage: Tensor, index: Tensor, values: Tensor) -> None:
+    storage.view(-1, *storage.shape[2:]).index_copy_(0, index, values)
+
+
 def _check_int(name: str, value: Any, minimum: int) -> int:
     if isinstance(value, bool) or not isinstance(value, int) or value < minimum:
         raise ValueError(f"GraphReplayBuffer.{name} must be an integer >= {minimum}, got {value!r}")
@@ -149,7 +159,15 @@ class GraphReplayBuffer:
         self.num_pois = _check_int("num_pois", num_pois, 1)
         self.horizon = _check_int("horizon", horizon, 1)
         self.act_dim = _check_int("act_dim", act_dim, 1)
-        _check_int("capacity", capacity, num_envs * horizon)
+        if (
+            isinstance(capacity, bool)
+            or not isinstance(capacity, int)
+            or capacity < num_envs * horizon
+        ):
+            raise ValueError(
+                f"GraphReplayBuffer.capacity must be an integer >= num_envs * horizon "
+                f"(= {num_envs * horizon}: one episode slot per env), got {capacity!r}"
+            )
         if not isinstance(graphs, bool):
             raise ValueError(f"GraphReplayBuffer.graphs must be True or False, got {graphs!r}")
         if flat_dim is not None:
@@ -159,7 +177,9 @@ class GraphReplayBuffer:
                 f"GraphReplayBuffer.hidden_dtype must be one of torch.float16, torch.bfloat16, "
                 f"torch.float32, got {hidden_dtype!r}"
             )
-        if not isinstance(hidden_sizes, Mapping) or not all(isinstance(k, str) for k in hidden_sizes):
+        if not isinstance(hidden_sizes, Mapping) or not all(
+            isinstance(k, str) for k in hidden_sizes
+        ):
             raise ValueError(
                 f"GraphReplayBuffer.hidden_sizes must be a mapping of str to int >= 0, got {hidden_sizes!r}"
             )
@@ -168,7 +188,9 @@ class GraphReplayBuffer:
         try:
             self.device = torch.device(device)
         except (RuntimeError, TypeError) as err:
-            raise ValueError(f"GraphReplayBuffer.device must be a torch device, got {device!r}") from err
+            raise ValueError(
+                f"GraphReplayBuffer.device must be a torch device, got {device!r}"
+            ) from err
 
         self.graphs = graphs
         self.flat_dim = flat_dim
@@ -179,7 +201,10 @@ class GraphReplayBuffer:
         """Timeslots actually kept: ``capacity`` rounded up to whole episodes."""
 
         S, R, N, n = self.num_slots, horizon + 1, num_uavs, num_pois
-        zeros = lambda *shape, dtype=torch.float32: torch.zeros(*shape, dtype=dtype, device=self.device)  # noqa: E731
+
+        def zeros(*shape: int, dtype: torch.dtype = torch.float32) -> Tensor:
+            return torch.zeros(*shape, dtype=dtype, device=self.device)
+
         self._store: dict[str, Tensor] = {
             "uav": zeros(S, R, N, 4),
             "poi": zeros(S, n, 2),
@@ -277,8 +302,9 @@ class GraphReplayBuffer:
             final_hidden = self._check_hidden("final_hidden", final_hidden, k)
 
         store = self._store
-        store["action"][slot, step] = action.to(self.device, torch.float32)
-        store["reward"][slot, step] = reward.to(self.device, torch.float32)
+        step_index = slot * self.horizon + step
+        _put(store["action"], step_index, action.to(self.device, torch.float32))
+        _put(store["reward"], step_index, reward.to(self.device, torch.float32))
         self._write_row(slot, nxt, next_obs, next_hidden)
         self._rows[slot] = nxt + 1
         self._step = nxt
@@ -286,7 +312,9 @@ class GraphReplayBuffer:
             # The terminal row replaces the new episode's first observation written above.
             self._write_row(slot[done_envs], nxt[done_envs], final_obs, final_hidden)  # type: ignore[arg-type]
             self._begin_episodes(
-                done_envs, next_obs[done_envs], {key: h[done_envs] for key, h in next_hidden.items()}
+                done_envs,
+                next_obs[done_envs],
+                {key: h[done_envs] for key, h in next_hidden.items()},
             )
 
     def _begin_episodes(self, envs: Tensor, obs: ReconObs, hidden: Mapping[str, Tensor]) -> None:
@@ -313,17 +341,20 @@ class GraphReplayBuffer:
         self._cursor = (int(new[-1]) + 1) % S
         return new
 
-    def _write_row(self, slot: Tensor, row: Tensor, obs: ReconObs, hidden: Mapping[str, Tensor]) -> None:
+    def _write_row(
+        self, slot: Tensor, row: Tensor, obs: ReconObs, hidden: Mapping[str, Tensor]
+    ) -> None:
         store, b = self._store, slot.shape[0]
-        store["uav"][slot, row] = obs.uav.to(self.device, torch.float32)
+        index = slot * (self.horizon + 1) + row
+        _put(store["uav"], index, obs.uav.to(self.device, torch.float32))
         if self.graphs:
             for name in ("obs_uav", "obs_poi", "comm"):
                 graph = getattr(obs, name).to(self.device, torch.bool)
-                store[name][slot, row] = pack_bits(graph.reshape(b, -1))
+                _put(store[name], index, pack_bits(graph.reshape(b, -1)))
         if self.flat_dim is not None:
-            store["flat"][slot, row] = obs.flat.to(self.device, torch.float32)  # type: ignore[union-attr]
+            _put(store["flat"], index, obs.flat.to(self.device, torch.float32))  # type: ignore[union-attr]
         for key, buf in self._hidden.items():
-            buf[slot, row] = hidden[key].to(self.device, self.hidden_dtype)
+            _put(buf, index, hidden[key].to(self.device, self.hidden_dtype))
 
     # ------------------------------------------------------------------ reading
 
@@ -353,44 +384,49 @@ class GraphReplayBuffer:
             raise IndexError(f"GraphReplayBuffer.get: indices must lie in [0, {int(ends[-1])})")
         slot = torch.searchsorted(ends, index, right=True)
         step = index - (ends[slot] - counts[slot])
+        row = slot * (self.horizon + 1) + step
+        step_index = slot * self.horizon + step
         return ReplayBatch(
-            obs=self._read_obs(slot, step),
-            action=self._store["action"][slot, step],
-            reward=self._store["reward"][slot, step],
-            next_obs=self._read_obs(slot, step + 1),
-            hidden=self._read_hidden(slot, step),
-            next_hidden=self._read_hidden(slot, step + 1),
+            obs=self._read_obs(slot, row),
+            action=_take(self._store["action"], step_index),
+            reward=_take(self._store["reward"], step_index),
+            next_obs=self._read_obs(slot, row + 1),
+            hidden=self._read_hidden(row),
+            next_hidden=self._read_hidden(row + 1),
             slot=slot,
             step=step,
         )
 
     def _read_obs(self, slot: Tensor, row: Tensor) -> ReconObs:
+        """Observations at flat row indices ``row`` (``slot * (T + 1) + t``) of slots ``slot``."""
         store, b, N, n = self._store, slot.shape[0], self.num_uavs, self.num_pois
         graphs: dict[str, Tensor | None] = {"obs_uav": None, "obs_poi": None, "comm": None}
         if self.graphs:
             for name, cols in (("obs_uav", N), ("obs_poi", n), ("comm", N)):
-                graphs[name] = unpack_bits(store[name][slot, row], N * cols).view(b, N, cols)
+                graphs[name] = unpack_bits(_take(store[name], row), N * cols).view(b, N, cols)
         return ReconObs(
-            uav=store["uav"][slot, row],
-            poi=store["poi"][slot],
-            flat=store["flat"][slot, row] if self.flat_dim is not None else None,
+            uav=_take(store["uav"], row),
+            poi=store["poi"].index_select(0, slot),
+            flat=_take(store["flat"], row) if self.flat_dim is not None else None,
             **graphs,  # type: ignore[arg-type]
         )
 
-    def _read_hidden(self, slot: Tensor, row: Tensor) -> dict[str, Tensor]:
+    def _read_hidden(self, row: Tensor) -> dict[str, Tensor]:
         out = {}
         for key, size in self.hidden_sizes.items():
             if size > 0:
-                out[key] = self._hidden[key][slot, row].float()
+                out[key] = _take(self._hidden[key], row).float()
             else:
-                out[key] = torch.zeros(slot.shape[0], self.num_uavs, 0, device=self.device)
+                out[key] = torch.zeros(row.shape[0], self.num_uavs, 0, device=self.device)
         return out
 
     # ------------------------------------------------------------------ checks
 
     def _check_obs(self, name: str, obs: Any, b: int) -> None:
         if not isinstance(obs, ReconObs):
-            raise ValueError(f"GraphReplayBuffer: {name} must be a ReconObs, got {type(obs).__name__}")
+            raise ValueError(
+                f"GraphReplayBuffer: {name} must be a ReconObs, got {type(obs).__name__}"
+            )
         N, n = self.num_uavs, self.num_pois
         _check_shape(f"{name}.uav", obs.uav, (b, N, 4))
         _check_shape(f"{name}.poi", obs.poi, (b, n, 2))
@@ -415,7 +451,13 @@ class GraphReplayBuffer:
 
     def nbytes(self) -> int:
         """Total bytes of storage, bookkeeping included."""
-        tensors = [*self._store.values(), *self._hidden.values(), self._rows, self._slot, self._step]
+        tensors = [
+            *self._store.values(),
+            *self._hidden.values(),
+            self._rows,
+            self._slot,
+            self._step,
+        ]
         return sum(t.numel() * t.element_size() for t in tensors)
 
     def bytes_per_timeslot(self) -> float:
@@ -483,8 +525,16 @@ class GraphReplayBuffer:
         pairs += [(f"hidden.{k}", t, state["hidden"].get(k)) for k, t in self._hidden.items()]
         pairs += [(k, getattr(self, f"_{k}"), state.get(k)) for k in ("rows", "slot", "step")]
         for name, mine, theirs in pairs:
-            if not isinstance(theirs, Tensor) or theirs.shape != mine.shape or theirs.dtype != mine.dtype:
-                got = f"{tuple(theirs.shape)} {theirs.dtype}" if isinstance(theirs, Tensor) else repr(theirs)
+            if (
+                not isinstance(theirs, Tensor)
+                or theirs.shape != mine.shape
+                or theirs.dtype != mine.dtype
+            ):
+                got = (
+                    f"{tuple(theirs.shape)} {theirs.dtype}"
+                    if isinstance(theirs, Tensor)
+                    else repr(theirs)
+                )
                 raise ValueError(
                     f"GraphReplayBuffer.load_state_dict: {name} mismatch: checkpoint {got}, "
                     f"buffer {tuple(mine.shape)} {mine.dtype}"
