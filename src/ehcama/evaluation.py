@@ -35,7 +35,8 @@ def run_episodes(
     if isinstance(episodes, bool) or not isinstance(episodes, int) or episodes < 1:
         raise ValueError(f"episodes must be an integer >= 1, got {episodes!r}")
     width = num_envs or min(episodes, 64)
-    env = ReconEnv(config, num_envs=width, device=device, seed=seed)
+    obs_mode = getattr(controller, "obs_mode", "graph")
+    env = ReconEnv(config, num_envs=width, device=device, seed=seed, obs_mode=obs_mode)
     obs = env.reset()
     controller.reset(env)
     chunks: dict[str, list[np.ndarray]] = {m: [] for m in METRICS}

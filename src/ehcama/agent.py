@@ -1,0 +1,94 @@
+"""A trained policy as a controller, and loading one from a run directory."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+from typing import Any
+
+import torch
+from torch import Tensor
+
+from ehcama import __version__
+from ehcama.algos import Learner, build_learner, get_method
+from ehcama.config import TrainConfig
+from ehcama.envs.obs import ReconObs
+from ehcama.envs.recon import ReconEnv
+from ehcama.io import load_checkpoint
+from ehcama.nn import Actor
+
+
+class AgentController:
+    """Drives a :class:`ReconEnv` with a trained actor, at any team size if it is shared.
+
+    Hidden states are zero at the start of each episode: they are reset for every env whose
+    timeslot counter is 0 (just reset, or auto-reset at the horizon).
+
+    Args:
+        actor: the policy network.
+        obs_mode: the observation form the actor reads ("graph" or "flat").
+        deterministic: the mean action ``tanh(mu)`` (True) or a sample.
+        seed: seed of the sampling generator.
+    """
+
+    def __init__(self, actor: Actor, obs_mode: str = "graph", deterministic: bool = True, seed: int = 0) -> None:
+        self.actor = actor
+        self.obs_mode = obs_mode
+        self.deterministic = deterministic
+        self.seed = seed
+        self.hidden: Tensor | None = None
+        self.generator: torch.Generator | None = None
+
+    def reset(self, env: ReconEnv) -> None:
+        self.hidden = torch.zeros(env.num_envs, env.config.num_uavs, self.actor.hidden_size, device=env.device)
+        self.generator = torch.Generator(device=env.device).manual_seed(self.seed)
+        self.actor.to(env.device)
+
+    @torch.no_grad()
+    def act(self, obs: ReconObs, env: ReconEnv) -> Tensor:
+        if self.hidden is None or self.hidden.shape[:2] != (env.num_envs, env.config.num_uavs):
+            self.reset(env)
+        assert self.hidden is not None
+        fresh = (env.t == 0).view(-1, 1, 1)
+        h = torch.where(fresh, torch.zeros_like(self.hidden), self.hidden)
+        action, _, self.hidden = self.actor.act(obs, h, deterministic=self.deterministic, generator=self.generator)
+        return action
+
+
+def read_run_config(run_dir: Path) -> TrainConfig:
+    """The resolved config of a run directory, with a one-line error when it is not one."""
+    path = Path(run_dir) / "config.json"
+    if not path.is_file():
+        raise ValueError(f"{run_dir} is not a run directory (no config.json)")
+    try:
+        data = json.loads(path.read_text())
+    except json.JSONDecodeError as exc:
+        raise ValueError(f"{path} is not valid JSON ({exc.msg} at line {exc.lineno})") from None
+    if not isinstance(data, dict) or "config" not in data:
+        raise ValueError(f"{path} has no 'config' entry: not written by ehcama train")
+    major = str(data.get("version", "0")).split(".")[0]
+    if major != __version__.split(".")[0]:
+        raise ValueError(f"{run_dir} was written by ehcama {data.get('version')}, incompatible with {__version__}")
+    return TrainConfig.from_dict(data["config"])
+
+
+def load_learner(run_dir: Path, checkpoint: str = "last.pt", device: str | torch.device = "cpu") -> tuple[TrainConfig, Learner, dict[str, Any]]:
+    """Config, learner with its trained weights, and the raw checkpoint of a run directory."""
+    cfg = read_run_config(run_dir)
+    payload = load_checkpoint(Path(run_dir) / "checkpoints" / checkpoint, map_location=device)
+    if payload.get("config") != cfg.to_dict():
+        raise ValueError(f"{run_dir}: checkpoint {checkpoint} was written with a different config than config.json")
+    learner = build_learner(cfg).to(device)
+    try:
+        learner.load_state_dict(payload["learner"])
+    except (RuntimeError, KeyError) as exc:
+        first = str(exc).strip().splitlines()[0]
+        raise ValueError(f"{run_dir}: checkpoint does not match the networks of its config ({first})") from None
+    learner.eval()
+    return cfg, learner, payload
+
+
+def load_controller(run_dir: Path, deterministic: bool = True, seed: int = 0, device: str | torch.device = "cpu") -> tuple[TrainConfig, AgentController]:
+    cfg, learner, _ = load_learner(run_dir, device=device)
+    spec = get_method(cfg.method)
+    return cfg, AgentController(learner.actor, obs_mode=spec.obs_mode, deterministic=deterministic, seed=seed)

@@ -1,0 +1,19 @@
+"""Learners and the method registry (SPEC sections 2 and 3)."""
+
+from __future__ import annotations
+
+from ehcama.algos.base import Learner
+from ehcama.algos.maxent import MaxEntropyLearner
+from ehcama.algos.registry import METHODS, MethodSpec, get_method, register
+from ehcama.config import TrainConfig
+
+__all__ = ["METHODS", "Learner", "MaxEntropyLearner", "MethodSpec", "build_learner", "get_method", "register"]
+
+
+def build_learner(cfg: TrainConfig) -> Learner:
+    """The learner of ``cfg.method``, with networks sized for ``cfg``."""
+    spec = get_method(cfg.method)
+    flat_dim = cfg.env.flat_dim if spec.obs_mode == "flat" else None
+    if spec.learner == "maxent":
+        return MaxEntropyLearner(spec, cfg, flat_dim)
+    raise ValueError(f"method {spec.name!r}: learner {spec.learner!r} is not implemented")

@@ -1,0 +1,88 @@
+"""Maximum-entropy off-policy learning (EHCAMA, Variant A, SAC): SPEC section 2.
+
+- Soft value ``V = min_c Q_c(o, m, a, h^Qc) - alpha * log pi(a | o, m, h^pi)``.
+- Critic loss: for each twin critic, the mean over UAVs and timeslots of ``(y - Q_c)^2`` with
+  ``y = r + gamma * V'(o', m', a')``, ``a' ~ pi'`` (the target actor, as in the paper) and
+  ``V'`` from the target critics at the stored next hidden states ``h'``. The horizon
+  truncates, so ``y`` always bootstraps.
+- Actor loss: ``-V`` with the reparameterised sample (critics frozen).
+- Temperature: fixed (paper: 2.5), or learned toward a target entropy (the paper's future work)
+  with ``alpha_loss = -log_alpha * (log pi + target_entropy)``.
+"""
+
+from __future__ import annotations
+
+import math
+
+import torch
+from torch import Tensor, nn
+
+from ehcama.algos.base import Learner, frozen, q_min
+from ehcama.algos.registry import MethodSpec
+from ehcama.buffer import ReplayBatch
+from ehcama.config import TrainConfig
+
+
+class MaxEntropyLearner(Learner):
+    """Twin-critic soft actor-critic over any encoder of the registry."""
+
+    def __init__(self, spec: MethodSpec, cfg: TrainConfig, flat_dim: int | None = None) -> None:
+        super().__init__(spec, cfg, flat_dim, num_critics=2)
+        alpha = cfg.alpha if spec.alpha is None else spec.alpha
+        self.adaptive = cfg.adaptive_alpha and alpha > 0
+        self.target_entropy = cfg.target_entropy if cfg.target_entropy is not None else -2.0
+        log_alpha = torch.tensor(math.log(alpha) if alpha > 0 else 0.0)
+        if self.adaptive:
+            self.log_alpha = nn.Parameter(log_alpha)
+        else:
+            self.register_buffer("log_alpha", log_alpha)
+        self.entropy_on = alpha > 0
+
+    @property
+    def alpha(self) -> Tensor:
+        if not self.entropy_on:
+            return torch.zeros((), device=self.log_alpha.device)
+        return self.log_alpha.detach().exp()
+
+    def param_groups(self) -> dict[str, list[nn.Parameter]]:
+        groups = super().param_groups()
+        if self.adaptive:
+            groups["alpha"] = [self.log_alpha]  # type: ignore[list-item]
+        return groups
+
+    def critic_target(self, batch: ReplayBatch, generator: torch.Generator | None) -> Tensor:
+        """``y = r + gamma * (min_c Q'_c(o', a') - alpha * log pi'(a' | o'))``, ``(b, N)``."""
+        with torch.no_grad():
+            nh = batch.next_hidden
+            next_action, next_logp, _ = self.target_actor.act(batch.next_obs, nh["actor"], generator=generator)
+            v_next = q_min(self.target_critics, batch.next_obs, next_action, nh)
+            assert next_logp is not None
+            v_next = v_next - self.alpha * next_logp
+            return batch.reward + self.cfg.gamma * v_next
+
+    def losses(self, batch: ReplayBatch, generator: torch.Generator | None) -> tuple[dict[str, Tensor], dict[str, float]]:
+        h = batch.hidden
+        y = self.critic_target(batch, generator)
+        critic_loss = torch.zeros((), device=y.device)
+        q_first = None
+        for i, critic in enumerate(self.critics):
+            q = critic(batch.obs, batch.action, h[f"critic{i + 1}"])[0]
+            critic_loss = critic_loss + (q - y).square().mean()
+            q_first = q if q_first is None else q_first
+
+        action, logp, _ = self.actor.act(batch.obs, h["actor"], generator=generator)
+        assert logp is not None
+        with frozen(self.critics):
+            q_pi = q_min(self.critics, batch.obs, action, h)
+        actor_loss = (self.alpha * logp - q_pi).mean()
+        losses = {"critic": critic_loss, "actor": actor_loss}
+        if self.adaptive:
+            losses["alpha"] = -(self.log_alpha * (logp.detach() + self.target_entropy)).mean()
+        assert q_first is not None
+        stats = {
+            "q": q_first.detach().mean().item(),
+            "target": y.mean().item(),
+            "entropy": -logp.detach().mean().item(),
+            "alpha": float(self.alpha),
+        }
+        return losses, stats

@@ -1,0 +1,197 @@
+"""Typed training configuration and its presets: the single source of truth for every default.
+
+``TrainConfig()`` holds the paper's numbers (Section 5.2, SPEC section 2). The presets scale
+the same configuration to a budget:
+
+- ``paper``: the paper (100K training episodes, d = 256, 50K-timeslot replay); GPU or cluster.
+- ``quick``: fits a 2-core CPU (EHCAMA at 20 UAVs in at most 15 minutes) and learns the task.
+- ``smoke``: seconds, for tests; it exercises every code path, it does not learn much.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import asdict, dataclass, field, fields, replace
+from typing import Any, Literal
+
+from ehcama.envs.config import ReconConfig
+
+Preset = Literal["paper", "quick", "smoke"]
+PRESETS: tuple[str, ...] = ("paper", "quick", "smoke")
+HiddenDtype = Literal["float16", "bfloat16", "float32"]
+
+
+@dataclass(frozen=True)
+class TrainConfig:
+    """Everything a training run needs besides the method's parts (see ``ehcama.algos``)."""
+
+    method: str = "ehcama"
+    """Name of the method in the registry (``ehcama methods`` lists them)."""
+    preset: str = "paper"
+    """Preset these values came from (recorded for the run directory)."""
+    seed: int = 0
+    """Seeds torch, the environments and the replay sampling; same seed, same run on the CPU."""
+    device: str = "auto"
+    """"auto" (CUDA when available), "cpu", "cuda" or "cuda:K"."""
+    env: ReconConfig = field(default_factory=ReconConfig)
+    """The scenario trained on."""
+    episodes: int = 100_000
+    """Training budget in episodes (all collection environments together); paper: 100K."""
+    num_envs: int = 16
+    """Environments collected in parallel (one batched ReconEnv)."""
+    hidden: int = 256
+    """d, the width of every FC and GRU layer (paper: 256)."""
+    heads: int = 4
+    """Attention heads per HGAT layer (paper: 4)."""
+    lr: float = 1e-3
+    """Adam learning rate of the actor, the critics and the temperature (paper: 1e-3)."""
+    gamma: float = 0.95
+    """Discount (paper: 0.95)."""
+    tau: float = 0.01
+    """Soft-update rate of the target networks (paper: 0.01)."""
+    batch_size: int = 128
+    """Timeslots per minibatch (paper: 128); each holds all N UAVs."""
+    buffer_capacity: int = 50_000
+    """Replay capacity in timeslots (paper: 50K)."""
+    updates_per_timeslot: float = 0.04
+    """Gradient updates per collected timeslot (paper: 4 updates every 100 timeslots)."""
+    warmup_timeslots: int = 1_000
+    """Timeslots collected before the first update."""
+    alpha: float = 2.5
+    """Entropy temperature (paper: 2.5 for EHCAMA and SAC); the initial value when adaptive."""
+    adaptive_alpha: bool = False
+    """Learn alpha toward ``target_entropy`` (the paper's future work); fixed when False."""
+    target_entropy: float | None = None
+    """Target entropy per UAV for the adaptive temperature; None means -action_dim."""
+    exploration_noise: float = 0.1
+    """Std of the Gaussian exploration noise of deterministic policies (DDPG-style methods)."""
+    grad_clip: float = 10.0
+    """Max global gradient norm per parameter group (0 disables; the paper is silent)."""
+    rollout_length: int = 20
+    """On-policy methods (Variant B): timeslots per update, with GAE."""
+    gae_lambda: float = 0.95
+    """On-policy methods: GAE lambda."""
+    hidden_dtype: HiddenDtype = "float16"
+    """Storage dtype of hidden states in the replay (GRU states lie in (-1, 1))."""
+    eval_every: int = 200
+    """Evaluate every this many training episodes (0: only at the end)."""
+    eval_episodes: int = 20
+    """Episodes of each periodic evaluation (mean action and sampled)."""
+    final_eval_episodes: int = 10_000
+    """Episodes of the final evaluation (paper: 10K test episodes)."""
+    checkpoint_every: int = 200
+    """Write a checkpoint every this many training episodes (0: only at the end)."""
+    threads: int = 0
+    """torch intra-op threads (0: torch's default)."""
+    gif: bool = True
+    """Render a GIF of the trained swarm at the end of the run."""
+
+    def __post_init__(self) -> None:
+        ints = {
+            "seed": 0, "episodes": 1, "num_envs": 1, "hidden": 1, "heads": 1, "batch_size": 1,
+            "buffer_capacity": 1, "warmup_timeslots": 0, "rollout_length": 1, "eval_every": 0,
+            "eval_episodes": 1, "final_eval_episodes": 1, "checkpoint_every": 0, "threads": 0,
+        }  # fmt: skip
+        for name, low in ints.items():
+            value = getattr(self, name)
+            if isinstance(value, bool) or not isinstance(value, int) or value < low:
+                raise ValueError(f"TrainConfig.{name} must be an integer >= {low}, got {value!r}")
+        if self.hidden % self.heads:
+            raise ValueError(f"TrainConfig.hidden ({self.hidden}) must be divisible by heads ({self.heads})")
+        floats = {
+            "lr": (0.0, False), "gamma": (0.0, True), "tau": (0.0, False), "updates_per_timeslot": (0.0, False),
+            "alpha": (0.0, True), "exploration_noise": (0.0, True), "grad_clip": (0.0, True),
+            "gae_lambda": (0.0, True),
+        }  # fmt: skip
+        for name, (low, inclusive) in floats.items():
+            value = getattr(self, name)
+            ok = isinstance(value, int | float) and not isinstance(value, bool) and math.isfinite(value)
+            ok = ok and (value >= low if inclusive else value > low)
+            if not ok:
+                bound = f">= {low:g}" if inclusive else f"> {low:g}"
+                raise ValueError(f"TrainConfig.{name} must be a finite number {bound}, got {value!r}")
+        for name in ("gamma", "tau", "gae_lambda"):
+            if getattr(self, name) > 1:
+                raise ValueError(f"TrainConfig.{name} must be <= 1, got {getattr(self, name)!r}")
+        if self.hidden_dtype not in ("float16", "bfloat16", "float32"):
+            raise ValueError(f"TrainConfig.hidden_dtype must be one of 'float16', 'bfloat16', 'float32', got {self.hidden_dtype!r}")
+        if self.buffer_capacity < self.num_envs * self.env.horizon:
+            raise ValueError(
+                f"TrainConfig.buffer_capacity ({self.buffer_capacity}) must hold at least one episode per "
+                f"environment: >= num_envs * horizon = {self.num_envs * self.env.horizon}"
+            )
+        if not isinstance(self.env, ReconConfig):
+            raise ValueError("TrainConfig.env must be a ReconConfig")
+
+    @property
+    def timeslots(self) -> int:
+        """Training budget in timeslots."""
+        return self.episodes * self.env.horizon
+
+    def to_dict(self) -> dict[str, Any]:
+        return asdict(self)
+
+    @classmethod
+    def from_dict(cls, data: dict[str, Any]) -> TrainConfig:
+        """Inverse of :meth:`to_dict`; unknown keys are rejected with the accepted ones."""
+        data = dict(data)
+        known = {f.name for f in fields(cls)}
+        unknown = sorted(set(data) - known)
+        if unknown:
+            raise ValueError(f"unknown TrainConfig field(s) {', '.join(unknown)}; accepted: {', '.join(sorted(known))}")
+        if isinstance(data.get("env"), dict):
+            data["env"] = ReconConfig.from_dict(data["env"])
+        return cls(**data)
+
+    def with_overrides(self, overrides: dict[str, Any]) -> TrainConfig:
+        """A copy with fields replaced; ``env.NAME`` keys reach the scenario."""
+        top = {k: v for k, v in overrides.items() if not k.startswith("env.")}
+        env = {k[4:]: v for k, v in overrides.items() if k.startswith("env.")}
+        known = {f.name for f in fields(self)}
+        unknown = sorted(set(top) - known)
+        if unknown:
+            raise ValueError(f"unknown TrainConfig field(s) {', '.join(unknown)}; accepted: {', '.join(sorted(known))}")
+        new_env = ReconConfig.from_dict({**self.env.to_dict(), **env}) if env else self.env
+        return replace(self, env=new_env, **top)
+
+
+def preset(name: str, method: str = "ehcama", num_uavs: int = 20, seed: int = 0) -> TrainConfig:
+    """The configuration of a preset for a method and a team size."""
+    if name not in PRESETS:
+        raise ValueError(f"preset must be one of {', '.join(PRESETS)}, got {name!r}")
+    env = ReconConfig(num_uavs=num_uavs)
+    base = TrainConfig(method=method, preset=name, seed=seed, env=env)
+    if name == "paper":
+        return base
+    if name == "quick":
+        return replace(
+            base,
+            episodes=1_600,
+            num_envs=16,
+            hidden=64,
+            buffer_capacity=40_000,
+            updates_per_timeslot=0.1,
+            warmup_timeslots=2_000,
+            eval_every=400,
+            eval_episodes=16,
+            final_eval_episodes=100,
+            checkpoint_every=400,
+        )
+    return replace(
+        base,
+        env=replace(env, horizon=25),
+        episodes=12,
+        num_envs=4,
+        hidden=16,
+        heads=2,
+        batch_size=16,
+        buffer_capacity=400,
+        updates_per_timeslot=0.1,
+        warmup_timeslots=100,
+        rollout_length=5,
+        eval_every=8,
+        eval_episodes=4,
+        final_eval_episodes=8,
+        checkpoint_every=8,
+        gif=False,
+    )
