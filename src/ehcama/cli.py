@@ -54,15 +54,37 @@ def summary_json(summary: dict[str, dict[str, float]]) -> dict[str, Any]:
     return out
 
 
-def _scenario(uavs: int, pois: int | None = None) -> Any:
+def _scenario(uavs: int | None, pois: int | None = None, base: Any = None) -> Any:
+    """The scenario: ``base`` (a run's, or the paper's) with the team size and PoIs replaced."""
+    from dataclasses import replace
+
     from ehcama.envs.config import ReconConfig
 
-    _positive("--uavs", uavs)
-    kwargs: dict[str, Any] = {"num_uavs": uavs}
+    config = base if base is not None else ReconConfig()
+    if uavs is not None:
+        _positive("--uavs", uavs)
+        config = replace(config, num_uavs=uavs)
     if pois is not None:
         _positive("--pois", pois)
-        kwargs["num_pois"] = pois
-    return ReconConfig(**kwargs)
+        config = replace(config, num_pois=pois)
+    return config
+
+
+def _resolve_controller(run_dir: Path | None, policy: str | None, uavs: int | None, pois: int | None, seed: int) -> tuple[Any, Any, str]:
+    """(controller, scenario, name) of a run directory or of a reference policy."""
+    if run_dir is not None and policy is not None:
+        _fail("give either a run directory or --policy, not both")
+    if run_dir is None:
+        return _controller(policy, seed), _scenario(uavs, pois), f"policy {policy}"
+    from ehcama.agent import load_controller
+    from ehcama.algos import get_method
+
+    cfg, controller = load_controller(run_dir, deterministic=True, seed=seed)
+    spec = get_method(cfg.method)
+    if uavs is not None and uavs != cfg.env.num_uavs and not spec.sharing:
+        _fail(f"{cfg.method} has one network per UAV (no parameter sharing): it runs only with its trained "
+              f"{cfg.env.num_uavs} UAVs, not --uavs {uavs}")
+    return controller, _scenario(uavs, pois, base=cfg.env), f"{cfg.method} from {run_dir}"
 
 
 def _controller(policy: str | None, seed: int) -> Any:
@@ -82,39 +104,39 @@ _POLICY = click.option("--policy", default=None, help="Reference policy: random,
 @app.command()
 @_RUN_DIR
 @_POLICY
-@click.option("--uavs", default=20, show_default=True, help="Number of UAVs N (may differ from training).")
+@click.option("--uavs", default=None, type=int, help="Number of UAVs N (default: the run's, else 20; may differ from training).")
 @click.option("--pois", default=None, type=int, help="Number of PoIs (default: the scenario's).")
 @click.option("--episodes", default=100, show_default=True, help="Fresh evaluation episodes.")
 @click.option("--seed", default=0, show_default=True, help="Seed of the evaluation environments.")
 @click.option("--json", "as_json", is_flag=True, help="Print one JSON object instead of a table.")
 def evaluate(
-    run_dir: Path | None, policy: str | None, uavs: int, pois: int | None, episodes: int, seed: int, as_json: bool
+    run_dir: Path | None, policy: str | None, uavs: int | None, pois: int | None, episodes: int, seed: int, as_json: bool
 ) -> None:
-    """Coverage, fairness, energy, CFE and return with 95% intervals."""
+    """Coverage, fairness, energy, CFE and return with 95% intervals.
+
+    Give a run directory (a trained policy, mean action) or --policy (a reference policy).
+    """
     from ehcama.evaluation import evaluate_controller
 
     _positive("--episodes", episodes)
     _nonnegative("--seed", seed)
-    config = _scenario(uavs, pois)
-    if run_dir is not None:
-        _fail(f"{run_dir}: evaluating a trained run needs `ehcama train` (not available in this version)")
-    controller = _controller(policy, seed)
+    controller, config, name = _resolve_controller(run_dir, policy, uavs, pois, seed)
     summary = evaluate_controller(controller, config, episodes, seed=seed)
     if as_json:
         click.echo(json.dumps(summary_json(summary)))
     else:
-        _print_table(f"policy {policy}, {uavs} UAVs, {episodes} episodes, seed {seed}", summary)
+        _print_table(f"{name}, {config.num_uavs} UAVs, {episodes} episodes, seed {seed}", summary)
 
 
 @app.command()
 @_RUN_DIR
 @_POLICY
-@click.option("--uavs", default=20, show_default=True, help="Number of UAVs N.")
+@click.option("--uavs", default=None, type=int, help="Number of UAVs N (default: the run's, else 20).")
 @click.option("--out", default="episode.gif", show_default=True, type=click.Path(path_type=Path),
               help="Output GIF; a PNG of the last frame is written beside it.")
 @click.option("--seed", default=0, show_default=True, help="Seed of the episode.")
 @click.option("--fps", default=10, show_default=True, help="Frames per second of the GIF.")
-def render(run_dir: Path | None, policy: str | None, uavs: int, out: Path, seed: int, fps: int) -> None:
+def render(run_dir: Path | None, policy: str | None, uavs: int | None, out: Path, seed: int, fps: int) -> None:
     """An animated GIF of one episode (and a PNG of its last frame). Headless."""
     from ehcama.envs.recon import ReconEnv
     from ehcama.envs.render import record_episode, save_gif, save_png
@@ -125,17 +147,71 @@ def render(run_dir: Path | None, policy: str | None, uavs: int, out: Path, seed:
         _fail(f"--out must end in .gif, got {str(out)!r}")
     if not out.parent.exists():
         _fail(f"--out: directory {str(out.parent)!r} does not exist")
-    config = _scenario(uavs)
-    if run_dir is not None:
-        _fail(f"{run_dir}: rendering a trained run needs `ehcama train` (not available in this version)")
-    controller = _controller(policy, seed)
-    env = ReconEnv(config, num_envs=1, seed=seed)
+    controller, config, _ = _resolve_controller(run_dir, policy, uavs, None, seed)
+    env = ReconEnv(config, num_envs=1, seed=seed, obs_mode=getattr(controller, "obs_mode", "graph"))
     frames, metrics = record_episode(env, controller, seed=seed)
     save_gif(frames, out, fps=fps)
     png = out.with_suffix(".png")
     save_png(frames[-1], png)
     summary = ", ".join(f"{k} {v:.4f}" for k, v in metrics.items())
     click.echo(f"wrote {out} ({len(frames)} frames) and {png}: {summary}")
+
+
+def _parse_overrides(items: tuple[str, ...]) -> dict[str, Any]:
+    """``--set key=value`` pairs; values are read as JSON when they parse (numbers, true, null)."""
+    out: dict[str, Any] = {}
+    for item in items:
+        key, sep, raw = item.partition("=")
+        if not sep or not key:
+            _fail(f"--set expects KEY=VALUE (e.g. --set lr=3e-4 or --set env.boundary=free), got {item!r}")
+        try:
+            out[key] = json.loads(raw)
+        except json.JSONDecodeError:
+            out[key] = raw
+    return out
+
+
+@app.command()
+@click.option("--method", default="ehcama", show_default=True, help="Method name (`ehcama methods` lists them).")
+@click.option("--uavs", default=20, show_default=True, help="Number of UAVs N.")
+@click.option("--preset", "preset_name", default="quick", show_default=True, help="paper, quick or smoke.")
+@click.option("--seed", default=0, show_default=True, help="Seed of the run.")
+@click.option("--out", default=None, type=click.Path(path_type=Path), help="Run directory (default: a new one under runs/).")
+@click.option("--device", default=None, help="auto, cpu, cuda or cuda:K (default: the preset's, auto).")
+@click.option("--episodes", default=None, type=int, help="Training episodes (default: the preset's).")
+@click.option("--set", "overrides", multiple=True, metavar="KEY=VALUE", help="Override any TrainConfig field (env.NAME for the scenario); repeatable.")
+@click.option("--progress/--no-progress", default=True, help="Show the progress bar.")
+def train(method: str, uavs: int, preset_name: str, seed: int, out: Path | None, device: str | None,
+          episodes: int | None, overrides: tuple[str, ...], progress: bool) -> None:  # fmt: skip
+    """Train a method and write a run directory; prints its evaluation next to the reference policies."""
+    import time
+
+    from ehcama.algos import get_method
+    from ehcama.config import PRESETS, preset
+    from ehcama.train import train as run_training
+
+    get_method(method)
+    if preset_name not in PRESETS:
+        _fail(f"--preset must be one of {', '.join(PRESETS)}, got {preset_name!r}")
+    _positive("--uavs", uavs)
+    _nonnegative("--seed", seed)
+    extra = _parse_overrides(overrides)
+    if device is not None:
+        extra["device"] = device
+    if episodes is not None:
+        _positive("--episodes", episodes)
+        extra["episodes"] = episodes
+    cfg = preset(preset_name, method=method, num_uavs=uavs, seed=seed).with_overrides(extra)
+    from ehcama.envs.recon import resolve_device
+
+    resolve_device(cfg.device)
+    if out is None:
+        out = Path("runs") / f"{method}-N{uavs}-{preset_name}-s{seed}-{time.strftime('%Y%m%d-%H%M%S')}"
+    if (out / "config.json").exists():
+        _fail(f"--out {out} already holds a run; choose another directory")
+    result = run_training(cfg, out, progress=progress)
+    click.echo((out / "eval.md").read_text())
+    click.echo(f"run directory: {out} (trained {result['train_episodes']} episodes in {result['train_wall_s']} s)")
 
 
 def main(argv: list[str] | None = None) -> int:

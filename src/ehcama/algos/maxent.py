@@ -63,24 +63,26 @@ class MaxEntropyLearner(Learner):
     def losses(self, batch: ReplayBatch, generator: torch.Generator | None) -> tuple[dict[str, Tensor], dict[str, float]]:
         h = batch.hidden
         y = self.critic_target(batch, generator)
-        critic_loss = torch.zeros((), device=y.device)
-        q_first = None
-        for i, critic in enumerate(self.critics):
-            q = critic(batch.obs, batch.action, h[f"critic{i + 1}"])[0]
-            critic_loss = critic_loss + (q - y).square().mean()
-            q_first = q if q_first is None else q_first
+        features = [critic.encoder(batch.obs) for critic in self.critics]
+        qs = [
+            critic.from_features(f, batch.action, h[f"critic{i + 1}"])[0]
+            for i, (critic, f) in enumerate(zip(self.critics, features, strict=True))
+        ]
+        critic_loss = torch.stack([(q - y).square().mean() for q in qs]).sum()
 
         action, logp, _ = self.actor.act(batch.obs, h["actor"], generator=generator)
         assert logp is not None
-        with frozen(self.critics):
-            q_pi = q_min(self.critics, batch.obs, action, h)
+        with frozen(self.critics):  # the actor loss reaches the critics' action input only
+            q_pi = torch.stack([
+                critic.from_features(f.detach(), action, h[f"critic{i + 1}"])[0]
+                for i, (critic, f) in enumerate(zip(self.critics, features, strict=True))
+            ]).amin(0)
         actor_loss = (self.alpha * logp - q_pi).mean()
         losses = {"critic": critic_loss, "actor": actor_loss}
         if self.adaptive:
             losses["alpha"] = -(self.log_alpha * (logp.detach() + self.target_entropy)).mean()
-        assert q_first is not None
         stats = {
-            "q": q_first.detach().mean().item(),
+            "q": qs[0].detach().mean().item(),
             "target": y.mean().item(),
             "entropy": -logp.detach().mean().item(),
             "alpha": float(self.alpha),

@@ -199,7 +199,15 @@ class Critic(nn.Module):
         Returns:
             ``(q (B, N), h_new (B, N, hidden_size))``.
         """
-        features = self.encoder(obs, uav_extra)
+        return self.from_features(self.encoder(obs, uav_extra), action, h)
+
+    def from_features(self, features: Tensor, action: Tensor, h: Tensor) -> tuple[Tensor, Tensor]:
+        """Q-values from precomputed encoder features ``(B, N, encoder.out_dim)``.
+
+        The observation part of the critic does not depend on the action, so a learner that
+        evaluates several actions on one observation (the critic loss on the stored action and
+        the actor loss on the policy's action) encodes the observation once.
+        """
         assert action.shape == (*features.shape[:2], self.action_dim), (
             f"Critic: action must be ({features.shape[0]}, {features.shape[1]}, {self.action_dim}), "
             f"got {tuple(action.shape)}"
