@@ -43,6 +43,9 @@ class TrainConfig:
     """d, the width of every FC and GRU layer (paper: 256)."""
     heads: int = 4
     """Attention heads per HGAT layer (paper: 4)."""
+    relative_positions: bool = True
+    """HGAT encoders see observed UAVs and PoIs relative to the observing UAV (translation
+    invariant; the UAV's own state stays absolute). False: the paper's absolute local states."""
     lr: float = 1e-3
     """Adam learning rate of the actor, the critics and the temperature (paper: 1e-3)."""
     gamma: float = 0.95
@@ -113,6 +116,8 @@ class TrainConfig:
         for name in ("gamma", "tau", "gae_lambda"):
             if getattr(self, name) > 1:
                 raise ValueError(f"TrainConfig.{name} must be <= 1, got {getattr(self, name)!r}")
+        if not isinstance(self.relative_positions, bool):
+            raise ValueError(f"TrainConfig.relative_positions must be true or false, got {self.relative_positions!r}")
         if self.hidden_dtype not in ("float16", "bfloat16", "float32"):
             raise ValueError(f"TrainConfig.hidden_dtype must be one of 'float16', 'bfloat16', 'float32', got {self.hidden_dtype!r}")
         if self.buffer_capacity < self.num_envs * self.env.horizon:

@@ -140,6 +140,35 @@ class Trainer:
         self.updates += 1
         self.last_stats = {**{f"loss_{k}": v.item() for k, v in losses.items()}, **stats}
 
+    # ------------------------------------------------------------------ collection
+    def start_collection(self) -> None:
+        """Reset the collection envs and hidden states and open the replay's episodes."""
+        obs = self.env.reset()
+        self._obs = obs
+        self._hidden = self.learner.initial_hidden(self.cfg.num_envs, self.cfg.env.num_uavs, self.device)
+        self.buffer.start(obs, self._hidden)
+
+    def step(self) -> tuple[torch.Tensor, dict[str, Any]]:
+        """One timeslot of every collection env, stored, then the updates it pays for.
+
+        Hidden states are zeroed for envs whose episode just ended (the auto-reset), and the
+        post-step state of those envs is stored as the ``h'`` of their last timeslot.
+        """
+        cfg = self.cfg
+        action, new_hidden = self.learner.collect(self._obs, self._hidden, self.act_gen)
+        self._obs, reward, done, info = self.env.step(action)
+        ended = bool(done.any())
+        fresh = done.view(-1, 1, 1)
+        self._hidden = {k: torch.where(fresh, torch.zeros_like(v), v) for k, v in new_hidden.items()} if ended else new_hidden
+        self.buffer.add(action, reward, self._obs, self._hidden, done, info.get("final_obs"), new_hidden if ended else None)
+        self.timeslots += cfg.num_envs
+        if self.timeslots >= cfg.warmup_timeslots and len(self.buffer) >= cfg.batch_size:
+            self.update_debt += cfg.updates_per_timeslot * cfg.num_envs
+            while self.update_debt >= 1.0:
+                self.update()
+                self.update_debt -= 1.0
+        return done, info
+
     # ------------------------------------------------------------------ evaluation
     def evaluate(self, episodes: int, deterministic: bool) -> dict[str, dict[str, float]]:
         controller = AgentController(self.learner.actor, self.spec.obs_mode, deterministic, seed=self.cfg.seed)
@@ -187,25 +216,12 @@ class Trainer:
         writer = SummaryWriter(str(self.run_dir / "tb"))
         start = time.perf_counter()
         bar = tqdm(total=cfg.episodes, unit="ep", disable=not self.progress, dynamic_ncols=True, desc=cfg.method)
-        B, N = cfg.num_envs, cfg.env.num_uavs
-        obs = self.env.reset()
-        hidden = self.learner.initial_hidden(B, N, self.device)
-        self.buffer.start(obs, hidden)
+        self.start_collection()
         next_eval = cfg.eval_every or math.inf
         next_ckpt = cfg.checkpoint_every or math.inf
         try:
             while self.episodes < cfg.episodes:
-                action, new_hidden = self.learner.collect(obs, hidden, self.act_gen)
-                obs, reward, done, info = self.env.step(action)
-                fresh = done.view(-1, 1, 1)
-                hidden = {k: torch.where(fresh, torch.zeros_like(v), v) for k, v in new_hidden.items()}
-                self.buffer.add(action, reward, obs, hidden, done, info.get("final_obs"), new_hidden if bool(done.any()) else None)
-                self.timeslots += B
-                if self.timeslots >= cfg.warmup_timeslots and len(self.buffer) >= cfg.batch_size:
-                    self.update_debt += cfg.updates_per_timeslot * B
-                    while self.update_debt >= 1.0:
-                        self.update()
-                        self.update_debt -= 1.0
+                done, info = self.step()
                 if "episode" in info:
                     finished = int(done.sum())
                     self.episodes += finished

@@ -20,15 +20,11 @@ def collected_trainer(tmp_path, method="ehcama", steps=30, **overrides):
     """A smoke-sized trainer whose buffer holds ``steps`` timeslots of every env."""
     cfg = replace(preset("smoke", method=method), device="cpu", **overrides)
     trainer = Trainer(cfg, tmp_path / "run", progress=False)
-    env, learner = trainer.env, trainer.learner
-    obs = env.reset()
-    hidden = learner.initial_hidden(cfg.num_envs, cfg.env.num_uavs, trainer.device)
-    trainer.buffer.start(obs, hidden)
+    trainer.cfg = replace(cfg, warmup_timeslots=10**9)  # collect only: no update in between
+    trainer.start_collection()
     for _ in range(steps):
-        action, new_hidden = learner.collect(obs, hidden, trainer.act_gen)
-        obs, reward, done, info = env.step(action)
-        hidden = {k: torch.where(done.view(-1, 1, 1), torch.zeros_like(v), v) for k, v in new_hidden.items()}
-        trainer.buffer.add(action, reward, obs, hidden, done, info.get("final_obs"), new_hidden if bool(done.any()) else None)
+        trainer.step()
+    trainer.cfg = cfg
     return trainer
 
 

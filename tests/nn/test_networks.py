@@ -121,14 +121,15 @@ def perturb(obs: ReconObs, *, uav: int | None = None, poi: int | None = None) ->
         ({"poi": 3}, False, False),
     ],
 )
+@pytest.mark.parametrize("relative", [False, True])
 def test_encoder_respects_masks(
-    change: dict[str, int], reaches_without_comm: bool, reaches_with_comm: bool
+    change: dict[str, int], reaches_without_comm: bool, reaches_with_comm: bool, relative: bool
 ) -> None:
     obs = hand_obs()
     changed = perturb(obs, **change)
     for communication, reaches in [(False, reaches_without_comm), (True, reaches_with_comm)]:
         torch.manual_seed(0)
-        encoder = GraphEncoder(hidden=HIDDEN, communication=communication)
+        encoder = GraphEncoder(hidden=HIDDEN, communication=communication, relative=relative, relative_scale=5.0)
         with torch.no_grad():
             diff = (encoder(obs)[0, 0] - encoder(changed)[0, 0]).abs().max().item()
         if reaches:
@@ -139,10 +140,11 @@ def test_encoder_respects_masks(
             )
 
 
-def test_encoder_receptive_field_on_random_graphs() -> None:
+@pytest.mark.parametrize("relative", [False, True])
+def test_encoder_receptive_field_on_random_graphs(relative: bool) -> None:
     """d out_i / d uav_j is exactly zero outside obs(i) and obs(k) for k in comm(i)."""
     torch.manual_seed(0)
-    encoder = GraphEncoder(hidden=HIDDEN, communication=True)
+    encoder = GraphEncoder(hidden=HIDDEN, communication=True, relative=relative, relative_scale=5.0)
     obs = random_obs(2, 12, 15, obs_range=0.25, comm_range=0.4, seed=3)
     uav = obs.uav.clone().requires_grad_(True)
     out = encoder(ReconObs(uav, obs.poi, obs.obs_uav, obs.obs_poi, obs.comm))
@@ -168,18 +170,18 @@ def test_hgat_mask_shape_is_checked() -> None:
 # --------------------------------------------------------------------------- equivariance
 
 
-def _nets(kind: Literal["graph", "flat"], recurrent: bool = True) -> tuple[Actor, torch.nn.Module]:
+def _nets(kind: Literal["graph", "flat"], recurrent: bool = True, relative: bool = False) -> tuple[Actor, torch.nn.Module]:
     torch.manual_seed(0)
-    actor = build_actor(kind, hidden=HIDDEN, recurrent=recurrent, flat_dim=FLAT_DIM)
+    actor = build_actor(kind, hidden=HIDDEN, recurrent=recurrent, flat_dim=FLAT_DIM, relative=relative, relative_scale=5.0)
     critic = build_critic(
-        kind, hidden=HIDDEN, recurrent=recurrent, flat_dim=FLAT_DIM, uav_extra_dim=2
+        kind, hidden=HIDDEN, recurrent=recurrent, flat_dim=FLAT_DIM, uav_extra_dim=2, relative=relative, relative_scale=5.0
     )
     return actor, critic
 
 
-@pytest.mark.parametrize("kind", ["graph", "flat"])
-def test_permutation_equivariance(kind: Literal["graph", "flat"]) -> None:
-    actor, critic = _nets(kind)
+@pytest.mark.parametrize(("kind", "relative"), [("graph", False), ("graph", True), ("flat", False)])
+def test_permutation_equivariance(kind: Literal["graph", "flat"], relative: bool) -> None:
+    actor, critic = _nets(kind, relative=relative)
     b, n = 3, 9
     obs = random_obs(b, n, 14, seed=5)
     perm = torch.randperm(n, generator=torch.Generator().manual_seed(7))
@@ -205,8 +207,9 @@ def test_permutation_equivariance(kind: Literal["graph", "flat"]) -> None:
 
 
 @pytest.mark.parametrize("num_pois", [6, 0])
-def test_empty_poi_rows_are_finite(num_pois: int) -> None:
-    actor, critic = _nets("graph")
+@pytest.mark.parametrize("relative", [False, True])
+def test_empty_poi_rows_are_finite(num_pois: int, relative: bool) -> None:
+    actor, critic = _nets("graph", relative=relative)
     obs = random_obs(2, 5, num_pois, seed=2)
     obs.obs_poi[:] = False
     if num_pois:
@@ -428,3 +431,23 @@ def test_gaussian_exploration_is_clipped_and_seeded() -> None:
     torch.testing.assert_close(noisy, again)
     assert (noisy.abs() <= 1).all() and (noisy == 1).any() and (noisy == -1).any()
     assert math.isclose((noisy[:, 0] < 0.95).float().mean().item(), 0.5, abs_tol=0.06)
+
+
+def test_relative_encoder_sees_own_position_and_ignores_unobserved_entities() -> None:
+    torch.manual_seed(0)
+    encoder = GraphEncoder(hidden=HIDDEN, communication=False, relative=True, relative_scale=5.0)
+    obs = random_obs(1, 6, 10, seed=4)
+    shift = torch.tensor([0.01, -0.02])
+    moved = ReconObs(
+        torch.cat([obs.uav[..., :2] + shift, obs.uav[..., 2:]], -1), obs.poi + shift,
+        obs.obs_uav, obs.obs_poi, obs.comm,
+    )
+    padded = ReconObs(
+        obs.uav, torch.cat([obs.poi, torch.full((1, 1, 2), 5.0)], 1),
+        obs.obs_uav, torch.cat([obs.obs_poi, torch.zeros(1, 6, 1, dtype=torch.bool)], -1), obs.comm,
+    )
+    with torch.no_grad():
+        base = encoder(obs)
+        # same neighbourhood geometry, other place: only the own absolute state differs
+        assert not torch.allclose(base, encoder(moved))
+        torch.testing.assert_close(encoder(padded), base)  # an unobserved PoI never matters

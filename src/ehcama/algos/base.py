@@ -66,7 +66,8 @@ class Learner(nn.Module):
         self.cfg = cfg
         kind = "graph" if spec.encoder == "hgat" else "flat"
         net = dict(kind=kind, hidden=cfg.hidden, heads=cfg.heads, communication=spec.communication,
-                   recurrent=spec.recurrent, flat_dim=flat_dim)  # fmt: skip
+                   recurrent=spec.recurrent, flat_dim=flat_dim, relative=cfg.relative_positions,
+                   relative_scale=cfg.env.area / cfg.env.obs_range)  # fmt: skip
         self.actor: Actor = build_actor(policy=spec.policy, **net)  # type: ignore[arg-type]
         self.critics = nn.ModuleList([build_critic(**net) for _ in range(num_critics)])  # type: ignore[arg-type]
         self.target_actor = copy.deepcopy(self.actor).requires_grad_(False)

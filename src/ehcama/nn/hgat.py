@@ -61,17 +61,30 @@ class HGATLayer(nn.Module):
         return x.view(b, m, self.heads, self.head_dim).transpose(1, 2)
 
     def _aggregate(self, q: Tensor, group: Tensor, mask: Tensor, index: int) -> Tensor:
-        """Masked attention of the queries over one group. Returns ``(B, N, hidden)``."""
+        """Masked attention of the queries over one group. Returns ``(B, N, hidden)``.
+
+        ``group`` is either shared by all queries, ``(B, M, d)`` with ``mask (B, N, M)``, or
+        gathered per query, ``(B, N, K, d)`` with ``mask (B, N, K)`` (each query attends over
+        its own K entities: pairwise features such as relative positions).
+        """
         b, heads, n, _ = q.shape
-        if group.shape[1] == 0:  # an empty group (e.g. zero PoIs): nothing to attend to
+        if group.shape[-2] == 0:  # an empty group (e.g. zero PoIs): nothing to attend to
             return q.new_zeros(b, n, self.hidden)
-        k = self._split_heads(self.keys[index](group))
-        v = self._split_heads(self.values[index](group))
         has_neighbour = mask.any(dim=-1, keepdim=True)  # (B, N, 1)
         # Empty rows attend to every entity (finite softmax, finite gradient) and are zeroed below.
         safe_mask = mask | ~has_neighbour
-        attended = F.scaled_dot_product_attention(q, k, v, attn_mask=safe_mask.unsqueeze(1))
-        attended = attended.transpose(1, 2).reshape(b, n, self.hidden)
+        if group.dim() == 4:
+            m = group.shape[2]
+            k = self.keys[index](group).view(b * n, m, heads, self.head_dim).transpose(1, 2)
+            v = self.values[index](group).view(b * n, m, heads, self.head_dim).transpose(1, 2)
+            q_rows = q.transpose(1, 2).reshape(b * n, heads, 1, self.head_dim)
+            attended = F.scaled_dot_product_attention(q_rows, k, v, attn_mask=safe_mask.view(b * n, 1, 1, m))
+            attended = attended.reshape(b, n, self.hidden)
+        else:
+            k = self._split_heads(self.keys[index](group))
+            v = self._split_heads(self.values[index](group))
+            attended = F.scaled_dot_product_attention(q, k, v, attn_mask=safe_mask.unsqueeze(1))
+            attended = attended.transpose(1, 2).reshape(b, n, self.hidden)
         return torch.where(has_neighbour, attended, torch.zeros_like(attended))
 
     def forward(self, query: Tensor, groups: Sequence[Tensor], masks: Sequence[Tensor]) -> Tensor:
@@ -79,8 +92,10 @@ class HGATLayer(nn.Module):
 
         Args:
             query: ``(B, N, q)`` features of the query entities.
-            groups: One ``(B, M_l, d_l)`` tensor per group.
-            masks: One ``(B, N, M_l)`` bool tensor per group; True = i attends to j.
+            groups: One tensor per group: ``(B, M_l, d_l)`` shared by all queries, or
+                ``(B, N, K_l, d_l)`` gathered per query.
+            masks: One ``(B, N, M_l)`` (or ``(B, N, K_l)``) bool tensor per group; True = i
+                attends to j.
 
         Returns:
             ``(B, N, hidden)`` new embeddings of the query entities.
@@ -98,11 +113,13 @@ class HGATLayer(nn.Module):
         for index, (group, mask, dim) in enumerate(
             zip(groups, masks, self.group_dims, strict=True)
         ):
-            assert group.dim() == 3 and group.shape[0] == b and group.shape[-1] == dim, (
-                f"HGATLayer: group {index} must be ({b}, M, {dim}), got {tuple(group.shape)}"
+            shared = group.dim() == 3 and group.shape[0] == b
+            per_query = group.dim() == 4 and group.shape[:2] == (b, n)
+            assert (shared or per_query) and group.shape[-1] == dim, (
+                f"HGATLayer: group {index} must be ({b}, M, {dim}) or ({b}, {n}, K, {dim}), got {tuple(group.shape)}"
             )
-            assert mask.dtype == torch.bool and tuple(mask.shape) == (b, n, group.shape[1]), (
-                f"HGATLayer: mask {index} must be bool ({b}, {n}, {group.shape[1]}), "
+            assert mask.dtype == torch.bool and tuple(mask.shape) == (b, n, group.shape[-2]), (
+                f"HGATLayer: mask {index} must be bool ({b}, {n}, {group.shape[-2]}), "
                 f"got {mask.dtype} {tuple(mask.shape)}"
             )
             parts.append(self._aggregate(q, group, mask, index))
@@ -123,6 +140,13 @@ class GraphEncoder(nn.Module):
         hidden: Width d of every layer.
         heads: Attention heads per HGAT layer.
         communication: Whether to run the communication layer.
+        relative: encode each observed entity relative to the observing UAV (its position
+            minus the UAV's, times ``relative_scale``, and its other features) instead of its
+            absolute local state; the UAV's own state stays absolute (it needs to know where
+            the border is). Each UAV attends over the K entities of its own neighbourhood (K =
+            the largest neighbourhood of the batch), which is exact: entities outside the
+            mask never contribute. False gives the paper's absolute local states.
+        relative_scale: factor on relative positions (area / obs_range brings them to [-1, 1]).
 
     Attributes:
         out_dim: ``2 * hidden`` with communication, else ``hidden``.
@@ -135,13 +159,19 @@ class GraphEncoder(nn.Module):
         hidden: int = 256,
         heads: int = 4,
         communication: bool = True,
+        relative: bool = False,
+        relative_scale: float = 1.0,
     ) -> None:
         super().__init__()
+        self.relative = relative
+        self.relative_scale = relative_scale
         self.uav_dim = uav_dim
         self.poi_dim = poi_dim
         self.communication = communication
         self.uav_encoder = nn.Sequential(nn.Linear(uav_dim, hidden), nn.ReLU())
         self.poi_encoder = nn.Sequential(nn.Linear(poi_dim, hidden), nn.ReLU())
+        # relative mode: the observed UAVs and PoIs get their own (pairwise) encoders
+        self.neighbour_encoder = nn.Sequential(nn.Linear(uav_dim, hidden), nn.ReLU()) if relative else None
         self.observe = HGATLayer(hidden, [hidden, hidden], hidden, heads)
         self.communicate = HGATLayer(hidden, [hidden], hidden, heads) if communication else None
         self.out_dim = 2 * hidden if communication else hidden
@@ -166,12 +196,43 @@ class GraphEncoder(nn.Module):
             f"GraphEncoder: PoI features have size {obs.poi.shape[-1]}, expected {self.poi_dim}"
         )
         e_uav = self.uav_encoder(uav)
-        e_poi = self.poi_encoder(obs.poi)
-        observed = self.observe(e_uav, [e_uav, e_poi], [obs.obs_uav, obs.obs_poi])
+        if self.relative:
+            assert self.neighbour_encoder is not None
+            pos = obs.uav[..., :2]
+            uav_idx, uav_mask = _neighbourhood(obs.obs_uav)
+            poi_idx, poi_mask = _neighbourhood(obs.obs_poi)
+            near_uav = _gather_rows(uav, uav_idx)  # (B, N, K, uav_dim)
+            rel = (near_uav[..., :2] - pos.unsqueeze(2)) * self.relative_scale
+            e_near_uav = self.neighbour_encoder(torch.cat([rel, near_uav[..., 2:]], dim=-1))
+            rel_poi = (_gather_rows(obs.poi, poi_idx)[..., :2] - pos.unsqueeze(2)) * self.relative_scale
+            e_near_poi = self.poi_encoder(rel_poi)
+            observed = self.observe(e_uav, [e_near_uav, e_near_poi], [uav_mask, poi_mask])
+        else:
+            e_poi = self.poi_encoder(obs.poi)
+            observed = self.observe(e_uav, [e_uav, e_poi], [obs.obs_uav, obs.obs_poi])
         if self.communicate is None:
             return observed
         communicated = self.communicate(observed, [observed], [obs.comm])
         return torch.cat([observed, communicated], dim=-1)
+
+
+def _neighbourhood(mask: Tensor) -> tuple[Tensor, Tensor]:
+    """Indices ``(B, N, K)`` of each row's neighbours (first) and their mask ``(B, N, K)``.
+
+    K is the largest neighbourhood in the batch (at least 1), so no neighbour is dropped.
+    """
+    m = mask.shape[-1]
+    k = min(m, max(1, int(mask.sum(-1).max()))) if mask.numel() else 0
+    values, index = mask.float().topk(k, dim=-1)
+    return index, values > 0
+
+
+def _gather_rows(entities: Tensor, index: Tensor) -> Tensor:
+    """``entities (B, M, d)`` gathered at ``index (B, N, K)``: ``(B, N, K, d)``."""
+    b, n, k = index.shape
+    d = entities.shape[-1]
+    flat = torch.gather(entities, 1, index.reshape(b, n * k, 1).expand(b, n * k, d))
+    return flat.view(b, n, k, d)
 
 
 class FlatEncoder(nn.Module):

@@ -224,6 +224,8 @@ def _build_encoder(
     communication: bool,
     flat_dim: int | None,
     uav_extra_dim: int,
+    relative: bool = False,
+    relative_scale: float = 1.0,
 ) -> Encoder:
     if kind == "graph":
         return GraphEncoder(
@@ -232,6 +234,8 @@ def _build_encoder(
             hidden=hidden,
             heads=heads,
             communication=communication,
+            relative=relative,
+            relative_scale=relative_scale,
         )
     if kind == "flat":
         if flat_dim is None:
@@ -249,6 +253,8 @@ def build_actor(
     policy: PolicyKind = "gaussian",
     flat_dim: int | None = None,
     act_dim: int = 2,
+    relative: bool = False,
+    relative_scale: float = 1.0,
 ) -> Actor:
     """Build a shared actor.
 
@@ -261,11 +267,13 @@ def build_actor(
         policy: "gaussian" (squashed Gaussian) or "deterministic" (tanh).
         flat_dim: Size of ``obs.flat`` (flat only).
         act_dim: Action dimension.
+        relative: Graph encoder on relative positions (see :class:`GraphEncoder`).
+        relative_scale: Factor on relative positions.
 
     Returns:
         The :class:`Actor`.
     """
-    encoder = _build_encoder(kind, hidden, heads, communication, flat_dim, 0)
+    encoder = _build_encoder(kind, hidden, heads, communication, flat_dim, 0, relative, relative_scale)
     core = RecurrentCore(encoder.out_dim, hidden, recurrent)
     head: PolicyHead
     if policy == "gaussian":
@@ -286,6 +294,8 @@ def build_critic(
     flat_dim: int | None = None,
     uav_extra_dim: int = 0,
     act_dim: int = 2,
+    relative: bool = False,
+    relative_scale: float = 1.0,
 ) -> Critic:
     """Build a shared critic (build it twice, with separate parameters, for twin critics).
 
@@ -298,10 +308,12 @@ def build_critic(
         flat_dim: Size of ``obs.flat`` (flat only).
         uav_extra_dim: Size k of the ``uav_extra`` passed to :meth:`Critic.forward` (0: none).
         act_dim: Action dimension.
+        relative: Graph encoder on relative positions (see :class:`GraphEncoder`).
+        relative_scale: Factor on relative positions.
 
     Returns:
         The :class:`Critic`.
     """
-    encoder = _build_encoder(kind, hidden, heads, communication, flat_dim, uav_extra_dim)
+    encoder = _build_encoder(kind, hidden, heads, communication, flat_dim, uav_extra_dim, relative, relative_scale)
     core = RecurrentCore(encoder.out_dim + hidden, hidden, recurrent)
     return Critic(encoder, core, action_dim=act_dim, action_hidden=hidden)
