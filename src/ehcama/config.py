@@ -169,18 +169,18 @@ def preset(name: str, method: str = "ehcama", num_uavs: int = 20, seed: int = 0)
     if name == "paper":
         return base
     if name == "quick":
+        # The paper's learning hyper-parameters (lr, gamma, tau, alpha 2.5, minibatch 128,
+        # 4 updates per 100 timeslots, 50K replay) on a budget: d = 64 and 640 episodes.
         return replace(
             base,
-            episodes=1_600,
+            episodes=640,
             num_envs=16,
             hidden=64,
-            buffer_capacity=40_000,
-            updates_per_timeslot=0.1,
             warmup_timeslots=2_000,
-            eval_every=400,
+            eval_every=160,
             eval_episodes=16,
             final_eval_episodes=100,
-            checkpoint_every=400,
+            checkpoint_every=160,
         )
     return replace(
         base,

@@ -168,3 +168,26 @@ def test_smoke_training_of_every_registered_method(tmp_path, method):
     assert result["updates"] > 0
     ours = result["results"][f"{method} (mean action)"]
     assert all(torch.isfinite(torch.tensor(v["mean"])) for v in ours.values())
+
+
+@pytest.mark.slow
+def test_ehcama_learns_beyond_its_untrained_self_and_random(tmp_path):
+    """A small run (6 UAVs, 96 episodes, about a minute) must clearly beat where it started and
+    the random policy on the mean-action return of fresh episodes. (Beating hover as well is
+    the quick preset's check, in the README: it needs a longer run.)"""
+    from ehcama.envs.policies import make_policy
+    from ehcama.evaluation import run_episodes
+
+    cfg = replace(
+        preset("quick"), device="cpu", env=ReconConfig(num_uavs=6), episodes=96, num_envs=8,
+        hidden=32, batch_size=64, buffer_capacity=9600, updates_per_timeslot=0.1, warmup_timeslots=800,
+        adaptive_alpha=True, eval_every=0, final_eval_episodes=32, gif=False,
+    )  # fmt: skip
+    trainer = Trainer(cfg, tmp_path / "run", progress=False)
+    before = trainer.evaluate(32, deterministic=True)["return"]["mean"]
+    result = trainer.train()
+    after = result["results"]["ehcama (mean action)"]["return"]["mean"]
+    seed = result["eval_seed"]
+    random_return = run_episodes(make_policy("random", seed=0), cfg.env, 32, seed=seed)["return"].mean()
+    assert after > before + 50, (before, after)
+    assert after > random_return + 20, (after, random_return)

@@ -74,12 +74,16 @@ class HGATLayer(nn.Module):
         # Empty rows attend to every entity (finite softmax, finite gradient) and are zeroed below.
         safe_mask = mask | ~has_neighbour
         if group.dim() == 4:
+            # One query per row over its own few keys: an explicit softmax is about twice as
+            # fast as scaled_dot_product_attention on (B*N) tiny problems (measured on CPU).
             m = group.shape[2]
-            k = self.keys[index](group).view(b * n, m, heads, self.head_dim).transpose(1, 2)
-            v = self.values[index](group).view(b * n, m, heads, self.head_dim).transpose(1, 2)
-            q_rows = q.transpose(1, 2).reshape(b * n, heads, 1, self.head_dim)
-            attended = F.scaled_dot_product_attention(q_rows, k, v, attn_mask=safe_mask.view(b * n, 1, 1, m))
-            attended = attended.reshape(b, n, self.hidden)
+            k = self.keys[index](group).view(b * n, m, heads, self.head_dim)
+            v = self.values[index](group).view(b * n, m, heads, self.head_dim)
+            q_rows = q.transpose(1, 2).reshape(b * n, 1, heads, self.head_dim)
+            scores = (q_rows * k).sum(-1) * self.head_dim**-0.5  # (B*N, m, heads)
+            scores = scores.masked_fill(~safe_mask.view(b * n, m, 1), float("-inf"))
+            weights = torch.softmax(scores, dim=1).unsqueeze(-1)
+            attended = (weights * v).sum(1).reshape(b, n, self.hidden)
         else:
             k = self._split_heads(self.keys[index](group))
             v = self._split_heads(self.values[index](group))
