@@ -8,12 +8,32 @@ UAVs (and their adjacencies).
 from __future__ import annotations
 
 from collections.abc import Sequence
+from dataclasses import dataclass
 
 import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
 
 from ehcama.envs.obs import ReconObs
+
+
+@dataclass
+class EdgeGroup:
+    """A group given as the edges of its graph, each with its own (pairwise) features.
+
+    Attributes:
+        features: ``(E, d)`` features of the neighbour j as seen from query i, one per edge.
+        row: ``(E,)`` long, flat index ``b * N + i`` of the query of each edge.
+    """
+
+    features: Tensor
+    row: Tensor
+
+
+def edges_of(mask: Tensor) -> tuple[Tensor, Tensor, Tensor]:
+    """``(b, i, j)`` index tensors of the True entries of ``mask (B, N, M)``, row-major."""
+    b, i, j = mask.nonzero(as_tuple=True)
+    return b, i, j
 
 
 class HGATLayer(nn.Module):
@@ -61,45 +81,54 @@ class HGATLayer(nn.Module):
         return x.view(b, m, self.heads, self.head_dim).transpose(1, 2)
 
     def _aggregate(self, q: Tensor, group: Tensor, mask: Tensor, index: int) -> Tensor:
-        """Masked attention of the queries over one group. Returns ``(B, N, hidden)``.
-
-        ``group`` is either shared by all queries, ``(B, M, d)`` with ``mask (B, N, M)``, or
-        gathered per query, ``(B, N, K, d)`` with ``mask (B, N, K)`` (each query attends over
-        its own K entities: pairwise features such as relative positions).
-        """
+        """Masked attention of the queries over one group shared by all queries:
+        ``group (B, M, d)``, ``mask (B, N, M)``. Returns ``(B, N, hidden)``."""
         b, heads, n, _ = q.shape
-        if group.shape[-2] == 0:  # an empty group (e.g. zero PoIs): nothing to attend to
+        if group.shape[1] == 0:  # an empty group (e.g. zero PoIs): nothing to attend to
             return q.new_zeros(b, n, self.hidden)
+        k = self._split_heads(self.keys[index](group))
+        v = self._split_heads(self.values[index](group))
         has_neighbour = mask.any(dim=-1, keepdim=True)  # (B, N, 1)
         # Empty rows attend to every entity (finite softmax, finite gradient) and are zeroed below.
         safe_mask = mask | ~has_neighbour
-        if group.dim() == 4:
-            # One query per row over its own few keys: an explicit softmax is about twice as
-            # fast as scaled_dot_product_attention on (B*N) tiny problems (measured on CPU).
-            m = group.shape[2]
-            k = self.keys[index](group).view(b * n, m, heads, self.head_dim)
-            v = self.values[index](group).view(b * n, m, heads, self.head_dim)
-            q_rows = q.transpose(1, 2).reshape(b * n, 1, heads, self.head_dim)
-            scores = (q_rows * k).sum(-1) * self.head_dim**-0.5  # (B*N, m, heads)
-            scores = scores.masked_fill(~safe_mask.view(b * n, m, 1), float("-inf"))
-            weights = torch.softmax(scores, dim=1).unsqueeze(-1)
-            attended = (weights * v).sum(1).reshape(b, n, self.hidden)
-        else:
-            k = self._split_heads(self.keys[index](group))
-            v = self._split_heads(self.values[index](group))
-            attended = F.scaled_dot_product_attention(q, k, v, attn_mask=safe_mask.unsqueeze(1))
-            attended = attended.transpose(1, 2).reshape(b, n, self.hidden)
+        attended = F.scaled_dot_product_attention(q, k, v, attn_mask=safe_mask.unsqueeze(1))
+        attended = attended.transpose(1, 2).reshape(b, n, self.hidden)
         return torch.where(has_neighbour, attended, torch.zeros_like(attended))
 
-    def forward(self, query: Tensor, groups: Sequence[Tensor], masks: Sequence[Tensor]) -> Tensor:
+    def _aggregate_edges(self, q: Tensor, edges: EdgeGroup, index: int) -> Tensor:
+        """Attention over an edge list: each edge carries its own (pairwise) features.
+
+        Written by hand because torch has no segment softmax: scores per edge, the softmax
+        over the edges of each query row with ``scatter_reduce`` (max, for stability) and
+        ``index_add_`` (sums). Queries without an edge get exactly zero. Returns ``(B, N, hidden)``.
+        """
+        b, heads, n, hd = q.shape
+        rows = b * n
+        q_rows = q.transpose(1, 2).reshape(rows, heads, hd)
+        if edges.row.numel() == 0:
+            return q.new_zeros(b, n, self.hidden)
+        k = self.keys[index](edges.features).view(-1, heads, hd)
+        v = self.values[index](edges.features).view(-1, heads, hd)
+        scores = (q_rows[edges.row] * k).sum(-1) * hd**-0.5  # (E, heads)
+        row_max = scores.new_full((rows, heads), float("-inf"))
+        row_max = row_max.scatter_reduce(0, edges.row.unsqueeze(1).expand_as(scores), scores.detach(), "amax")
+        weights = (scores - row_max[edges.row]).exp()
+        total = scores.new_zeros(rows, heads).index_add_(0, edges.row, weights)
+        weights = weights / total[edges.row]
+        out = q.new_zeros(rows, heads, hd).index_add_(0, edges.row, weights.unsqueeze(-1) * v)
+        return out.view(b, n, self.hidden)
+
+    def forward(
+        self, query: Tensor, groups: Sequence[Tensor | EdgeGroup], masks: Sequence[Tensor | None]
+    ) -> Tensor:
         """Attend from every query entity over its neighbours in each group.
 
         Args:
             query: ``(B, N, q)`` features of the query entities.
-            groups: One tensor per group: ``(B, M_l, d_l)`` shared by all queries, or
-                ``(B, N, K_l, d_l)`` gathered per query.
-            masks: One ``(B, N, M_l)`` (or ``(B, N, K_l)``) bool tensor per group; True = i
-                attends to j.
+            groups: One per group: a ``(B, M_l, d_l)`` tensor of entities shared by all queries,
+                or an :class:`EdgeGroup` (an edge list with pairwise features).
+            masks: One ``(B, N, M_l)`` bool tensor per shared group (True = i attends to j);
+                None for an edge group (its edges are the mask).
 
         Returns:
             ``(B, N, hidden)`` new embeddings of the query entities.
@@ -117,14 +146,18 @@ class HGATLayer(nn.Module):
         for index, (group, mask, dim) in enumerate(
             zip(groups, masks, self.group_dims, strict=True)
         ):
-            shared = group.dim() == 3 and group.shape[0] == b
-            per_query = group.dim() == 4 and group.shape[:2] == (b, n)
-            assert (shared or per_query) and group.shape[-1] == dim, (
-                f"HGATLayer: group {index} must be ({b}, M, {dim}) or ({b}, {n}, K, {dim}), got {tuple(group.shape)}"
+            if isinstance(group, EdgeGroup):
+                assert group.features.shape[-1] == dim, (
+                    f"HGATLayer: edge features of group {index} must have size {dim}, got {group.features.shape[-1]}"
+                )
+                parts.append(self._aggregate_edges(q, group, index))
+                continue
+            assert group.dim() == 3 and group.shape[0] == b and group.shape[-1] == dim, (
+                f"HGATLayer: group {index} must be ({b}, M, {dim}), got {tuple(group.shape)}"
             )
-            assert mask.dtype == torch.bool and tuple(mask.shape) == (b, n, group.shape[-2]), (
-                f"HGATLayer: mask {index} must be bool ({b}, {n}, {group.shape[-2]}), "
-                f"got {mask.dtype} {tuple(mask.shape)}"
+            assert mask is not None and mask.dtype == torch.bool and tuple(mask.shape) == (b, n, group.shape[1]), (
+                f"HGATLayer: mask {index} must be bool ({b}, {n}, {group.shape[1]}), "
+                f"got {None if mask is None else (mask.dtype, tuple(mask.shape))}"
             )
             parts.append(self._aggregate(q, group, mask, index))
         return F.relu(self.out(torch.cat(parts, dim=-1)))
@@ -147,9 +180,8 @@ class GraphEncoder(nn.Module):
         relative: encode each observed entity relative to the observing UAV (its position
             minus the UAV's, times ``relative_scale``, and its other features) instead of its
             absolute local state; the UAV's own state stays absolute (it needs to know where
-            the border is). Each UAV attends over the K entities of its own neighbourhood (K =
-            the largest neighbourhood of the batch), which is exact: entities outside the
-            mask never contribute. False gives the paper's absolute local states.
+            the border is). The pairs are encoded as an edge list of the observation graph, so
+            only observed entities cost anything. False gives the paper's absolute local states.
         relative_scale: factor on relative positions (area / obs_range brings them to [-1, 1]).
 
     Attributes:
@@ -202,15 +234,17 @@ class GraphEncoder(nn.Module):
         e_uav = self.uav_encoder(uav)
         if self.relative:
             assert self.neighbour_encoder is not None
+            n = uav.shape[1]
             pos = obs.uav[..., :2]
-            uav_idx, uav_mask = _neighbourhood(obs.obs_uav)
-            poi_idx, poi_mask = _neighbourhood(obs.obs_poi)
-            near_uav = _gather_rows(uav, uav_idx)  # (B, N, K, uav_dim)
-            rel = (near_uav[..., :2] - pos.unsqueeze(2)) * self.relative_scale
-            e_near_uav = self.neighbour_encoder(torch.cat([rel, near_uav[..., 2:]], dim=-1))
-            rel_poi = (_gather_rows(obs.poi, poi_idx)[..., :2] - pos.unsqueeze(2)) * self.relative_scale
-            e_near_poi = self.poi_encoder(rel_poi)
-            observed = self.observe(e_uav, [e_near_uav, e_near_poi], [uav_mask, poi_mask])
+            # Only the observed pairs are encoded (about 2 PoIs and 1.3 UAVs per UAV at the
+            # paper's density): an edge list instead of dense (N x M) pairwise tensors.
+            b, i, j = edges_of(obs.obs_uav)
+            rel = (pos[b, j] - pos[b, i]) * self.relative_scale
+            near_uav = EdgeGroup(self.neighbour_encoder(torch.cat([rel, uav[b, j, 2:]], dim=-1)), b * n + i)
+            b, i, j = edges_of(obs.obs_poi)
+            rel_poi = (obs.poi[b, j] - pos[b, i]) * self.relative_scale
+            near_poi = EdgeGroup(self.poi_encoder(rel_poi), b * n + i)
+            observed = self.observe(e_uav, [near_uav, near_poi], [None, None])
         else:
             e_poi = self.poi_encoder(obs.poi)
             observed = self.observe(e_uav, [e_uav, e_poi], [obs.obs_uav, obs.obs_poi])
@@ -218,25 +252,6 @@ class GraphEncoder(nn.Module):
             return observed
         communicated = self.communicate(observed, [observed], [obs.comm])
         return torch.cat([observed, communicated], dim=-1)
-
-
-def _neighbourhood(mask: Tensor) -> tuple[Tensor, Tensor]:
-    """Indices ``(B, N, K)`` of each row's neighbours (first) and their mask ``(B, N, K)``.
-
-    K is the largest neighbourhood in the batch (at least 1), so no neighbour is dropped.
-    """
-    m = mask.shape[-1]
-    k = min(m, max(1, int(mask.sum(-1).max()))) if mask.numel() else 0
-    values, index = mask.float().topk(k, dim=-1)
-    return index, values > 0
-
-
-def _gather_rows(entities: Tensor, index: Tensor) -> Tensor:
-    """``entities (B, M, d)`` gathered at ``index (B, N, K)``: ``(B, N, K, d)``."""
-    b, n, k = index.shape
-    d = entities.shape[-1]
-    flat = torch.gather(entities, 1, index.reshape(b, n * k, 1).expand(b, n * k, d))
-    return flat.view(b, n, k, d)
 
 
 class FlatEncoder(nn.Module):
