@@ -18,10 +18,18 @@ import torch
 CHECKPOINT_FORMAT = "ehcama-checkpoint-1"
 
 
-def _atomic(path: Path, write: Callable[[IO[bytes]], None]) -> None:
+def _umask() -> int:
+    mask = os.umask(0)
+    os.umask(mask)
+    return mask
+
+
+def atomic_write(path: Path, write: Callable[[IO[bytes]], None]) -> None:
+    """Call ``write`` on a binary handle of a temporary file, then rename it over ``path``."""
     path = Path(path)
     fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
     try:
+        os.fchmod(fd, 0o666 & ~_umask())  # mkstemp makes 0600; give the file the usual mode
         with os.fdopen(fd, "wb") as handle:
             write(handle)
             handle.flush()
@@ -33,7 +41,7 @@ def _atomic(path: Path, write: Callable[[IO[bytes]], None]) -> None:
 
 
 def atomic_write_bytes(path: Path, data: bytes) -> None:
-    _atomic(path, lambda h: h.write(data))
+    atomic_write(path, lambda h: h.write(data))
 
 
 def atomic_write_text(path: Path, text: str) -> None:
@@ -46,7 +54,7 @@ def atomic_write_json(path: Path, obj: Any) -> None:
 
 def save_checkpoint(path: Path, payload: dict[str, Any]) -> None:
     """``torch.save`` of plain containers and tensors, atomically."""
-    _atomic(path, lambda h: torch.save({"format": CHECKPOINT_FORMAT, **payload}, h))
+    atomic_write(path, lambda h: torch.save({"format": CHECKPOINT_FORMAT, **payload}, h))
 
 
 def load_checkpoint(path: Path, map_location: str | torch.device = "cpu") -> dict[str, Any]:

@@ -121,6 +121,7 @@ class Trainer:
         self.updates = 0
         self.update_debt = 0.0
         self.last_stats: dict[str, float] = {}
+        self._last_eval = -1
 
     # ------------------------------------------------------------------ one update
     def update(self) -> None:
@@ -254,6 +255,7 @@ class Trainer:
         return result
 
     def _periodic_eval(self, eval_csv: CsvLog, writer: Any) -> None:
+        self._last_eval = self.episodes
         for mode, deterministic in (("mean", True), ("sample", False)):
             summary = self.evaluate(self.cfg.eval_episodes, deterministic)
             means = {k: v["mean"] for k, v in summary.items()}
@@ -267,7 +269,8 @@ class Trainer:
         from ehcama.plots import learning_curve
 
         cfg = self.cfg
-        self._periodic_eval(eval_csv, _NullWriter())
+        if self._last_eval != self.episodes:  # the learning curve ends at the final policy
+            self._periodic_eval(eval_csv, _NullWriter())
         seed = cfg.seed + EVAL_SEED_OFFSET
         rows: dict[str, dict[str, dict[str, float]]] = {
             f"{cfg.method} (mean action)": self.evaluate(cfg.final_eval_episodes, True),

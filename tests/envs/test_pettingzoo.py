@@ -124,4 +124,5 @@ def test_render_and_seeded_spaces() -> None:
     last = env.render()
     assert last is not None and last.shape == frame.shape
     assert env.render() is not None  # the finished episode's last timeslot stays drawable
-    assert ReconParallelEnv(CONFIG).render() is None  # no render_mode: a warning, no picture
+    with pytest.warns(UserWarning, match="without a render_mode"):
+        assert ReconParallelEnv(CONFIG).render() is None  # no render_mode: a warning, no picture

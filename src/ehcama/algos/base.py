@@ -20,7 +20,7 @@ from ehcama.algos.registry import MethodSpec
 from ehcama.buffer import ReplayBatch
 from ehcama.config import TrainConfig
 from ehcama.envs.obs import ReconObs
-from ehcama.nn import Actor, Critic, build_actor, build_critic
+from ehcama.nn import Actor, build_actor, build_critic
 
 Hidden = dict[str, Tensor]
 

@@ -13,12 +13,11 @@ from __future__ import annotations
 
 import math
 import os
-import tempfile
 from collections import deque
-from collections.abc import Callable, Sequence
+from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
-from typing import TYPE_CHECKING, Any
+from typing import IO, TYPE_CHECKING, Any
 
 import numpy as np
 import torch
@@ -27,6 +26,7 @@ from torch import Tensor
 
 from ehcama.envs.metrics import episode_metrics
 from ehcama.envs.recon import ReconEnv
+from ehcama.io import atomic_write
 
 if TYPE_CHECKING:
     from ehcama.envs.policies import Controller
@@ -311,18 +311,6 @@ def _checked_target(path: str | os.PathLike[str], suffix: str) -> Path:
     return target
 
 
-def _write_atomically(target: Path, write: Callable[[str], None]) -> None:
-    """Write through a temporary file in the same folder, then rename it over ``target``."""
-    fd, tmp = tempfile.mkstemp(prefix=f".{target.name}.", suffix=".tmp", dir=target.parent)
-    os.close(fd)
-    try:
-        write(tmp)
-        os.replace(tmp, target)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
-
-
 def _checked_frame(frame: np.ndarray) -> np.ndarray:
     array = np.asarray(frame)
     if array.dtype != np.uint8 or array.ndim != 3 or array.shape[2] != 3:
@@ -351,12 +339,12 @@ def save_gif(frames: Sequence[np.ndarray], path: str | os.PathLike[str], fps: fl
     images = [Image.fromarray(a) for a in arrays]
     duration = max(1, int(round(1000 / fps)))
 
-    def write(tmp: str) -> None:
+    def write(handle: IO[bytes]) -> None:
         images[0].save(
-            tmp, format="GIF", save_all=True, append_images=images[1:], duration=duration, loop=0, optimize=True
+            handle, format="GIF", save_all=True, append_images=images[1:], duration=duration, loop=0, optimize=True
         )
 
-    _write_atomically(target, write)
+    atomic_write(target, write)
     return target
 
 
@@ -364,5 +352,5 @@ def save_png(frame: np.ndarray, path: str | os.PathLike[str]) -> Path:
     """Write one frame as a PNG at ``path`` (atomically); ValueError on a bad suffix or folder."""
     target = _checked_target(path, ".png")
     image = Image.fromarray(_checked_frame(frame))
-    _write_atomically(target, lambda tmp: image.save(tmp, format="PNG"))
+    atomic_write(target, lambda handle: image.save(handle, format="PNG"))
     return target
