@@ -14,6 +14,7 @@ from typing import Any
 import click
 
 from ehcama import __version__
+from ehcama.errors import NonFiniteError
 
 
 @click.group(context_settings={"help_option_names": ["-h", "--help"]})
@@ -157,6 +158,33 @@ def render(run_dir: Path | None, policy: str | None, uavs: int | None, out: Path
     click.echo(f"wrote {out} ({len(frames)} frames) and {png}: {summary}")
 
 
+_TABLE_COLUMNS = (("entropy", "E"), ("hgat", "H"), ("sharing", "S"), ("recurrent", "R"), ("communication", "C"))
+
+
+@app.command()
+@click.option("--json", "as_json", is_flag=True, help="Print one JSON object {method: Table 1 row} instead of a table.")
+def methods(as_json: bool) -> None:
+    """The registered methods: Table 1 of the paper (read off the registry) and how each differs.
+
+    Columns: E entropy term, H HGAT encoder, S parameter sharing, R recurrent, C communication.
+    """
+    from ehcama.algos import METHODS
+
+    rows = {name: spec.table_row() for name, spec in METHODS.items()}
+    if as_json:
+        click.echo(json.dumps(rows))
+        return
+    width = max(len("method"), *(len(name) for name in rows)) + 2
+    header = f"{'method':<{width}}{'policy':<15}" + "".join(f"{short:<5}" for _, short in _TABLE_COLUMNS)
+    lines = [header.rstrip()]
+    for name, row in rows.items():
+        flags = "".join(f"{'yes' if row[key] else '-':<5}" for key, _ in _TABLE_COLUMNS)
+        lines.append(f"{name:<{width}}{row['policy']:<15}{flags}".rstrip())
+    lines.append("")
+    lines += [f"{name}: {spec.summary}" for name, spec in METHODS.items()]
+    click.echo("\n".join(lines))
+
+
 def _parse_overrides(items: tuple[str, ...]) -> dict[str, Any]:
     """``--set key=value`` pairs; values are read as JSON when they parse (numbers, true, null)."""
     out: dict[str, Any] = {}
@@ -171,6 +199,22 @@ def _parse_overrides(items: tuple[str, ...]) -> dict[str, Any]:
     return out
 
 
+def _read_config_file(path: Path) -> dict[str, Any]:
+    """A JSON file of TrainConfig fields (``"env": {...}`` for the scenario), as overrides."""
+    try:
+        data = json.loads(path.read_text())
+    except OSError as exc:
+        _fail(f"--config {path}: {exc.strerror}")
+    except json.JSONDecodeError as exc:
+        _fail(f"--config {path} is not valid JSON ({exc.msg} at line {exc.lineno}, column {exc.colno})")
+    if not isinstance(data, dict):
+        _fail(f"--config {path} must hold a JSON object of TrainConfig fields, got {type(data).__name__}")
+    env = data.pop("env", {})
+    if not isinstance(env, dict):
+        _fail(f"--config {path}: 'env' must be an object of ReconConfig fields, got {type(env).__name__}")
+    return {**data, **{f"env.{k}": v for k, v in env.items()}}
+
+
 @app.command()
 @click.option("--method", default="ehcama", show_default=True, help="Method name (`ehcama methods` lists them).")
 @click.option("--uavs", default=20, show_default=True, help="Number of UAVs N.")
@@ -179,36 +223,53 @@ def _parse_overrides(items: tuple[str, ...]) -> dict[str, Any]:
 @click.option("--out", default=None, type=click.Path(path_type=Path), help="Run directory (default: a new one under runs/).")
 @click.option("--device", default=None, help="auto, cpu, cuda or cuda:K (default: the preset's, auto).")
 @click.option("--episodes", default=None, type=int, help="Training episodes (default: the preset's).")
+@click.option("--config", "config_file", default=None, type=click.Path(path_type=Path), help="JSON file of TrainConfig fields (applied before --set).")
 @click.option("--set", "overrides", multiple=True, metavar="KEY=VALUE", help="Override any TrainConfig field (env.NAME for the scenario); repeatable.")
+@click.option("--resume", "resume_dir", default=None, type=click.Path(path_type=Path), help="Continue the run in this directory from its last checkpoint.")
 @click.option("--progress/--no-progress", default=True, help="Show the progress bar.")
-def train(method: str, uavs: int, preset_name: str, seed: int, out: Path | None, device: str | None,
-          episodes: int | None, overrides: tuple[str, ...], progress: bool) -> None:  # fmt: skip
+@click.pass_context
+def train(ctx: click.Context, method: str, uavs: int, preset_name: str, seed: int, out: Path | None, device: str | None,
+          episodes: int | None, config_file: Path | None, overrides: tuple[str, ...], resume_dir: Path | None,
+          progress: bool) -> None:  # fmt: skip
     """Train a method and write a run directory; prints its evaluation next to the reference policies."""
     import time
 
     from ehcama.algos import get_method
     from ehcama.config import PRESETS, preset
+    from ehcama.train import resume as resume_training
     from ehcama.train import train as run_training
 
+    if resume_dir is not None:
+        given = [f"--{name.replace('_', '-')}" for name in ctx.params
+                 if name not in ("resume_dir", "progress")
+                 and ctx.get_parameter_source(name) is not click.core.ParameterSource.DEFAULT]  # fmt: skip
+        if given:
+            _fail(f"--resume continues a run with its own config; drop {', '.join(given)}")
+        result = resume_training(resume_dir, progress=progress)
+        click.echo((resume_dir / "eval.md").read_text())
+        click.echo(f"run directory: {resume_dir} (trained {result['train_episodes']} episodes)")
+        return
     get_method(method)
     if preset_name not in PRESETS:
         _fail(f"--preset must be one of {', '.join(PRESETS)}, got {preset_name!r}")
     _positive("--uavs", uavs)
     _nonnegative("--seed", seed)
-    extra = _parse_overrides(overrides)
+    extra = _read_config_file(config_file) if config_file is not None else {}
+    extra.update(_parse_overrides(overrides))
     if device is not None:
         extra["device"] = device
     if episodes is not None:
         _positive("--episodes", episodes)
         extra["episodes"] = episodes
     cfg = preset(preset_name, method=method, num_uavs=uavs, seed=seed).with_overrides(extra)
+    get_method(cfg.method)
     from ehcama.envs.recon import resolve_device
 
     resolve_device(cfg.device)
     if out is None:
-        out = Path("runs") / f"{method}-N{uavs}-{preset_name}-s{seed}-{time.strftime('%Y%m%d-%H%M%S')}"
+        out = Path("runs") / f"{cfg.method}-N{cfg.env.num_uavs}-{preset_name}-s{cfg.seed}-{time.strftime('%Y%m%d-%H%M%S')}"
     if (out / "config.json").exists():
-        _fail(f"--out {out} already holds a run; choose another directory")
+        _fail(f"--out {out} already holds a run; choose another directory or --resume it")
     result = run_training(cfg, out, progress=progress)
     click.echo((out / "eval.md").read_text())
     click.echo(f"run directory: {out} (trained {result['train_episodes']} episodes in {result['train_wall_s']} s)")
@@ -232,6 +293,12 @@ def main(argv: list[str] | None = None) -> int:
     except (UserError, ValueError) as exc:
         click.echo(f"ehcama: error: {exc}", err=True)
         return 2
+    except NonFiniteError as exc:
+        click.echo(f"ehcama: training stopped: {exc}", err=True)
+        return 3
+    except KeyboardInterrupt:
+        click.echo("ehcama: interrupted; `ehcama train --resume DIR` continues from the last checkpoint", err=True)
+        return 130
     return result if isinstance(result, int) else 0
 
 

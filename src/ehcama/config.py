@@ -84,6 +84,9 @@ class TrainConfig:
     """Episodes of the final evaluation (paper: 10K test episodes)."""
     checkpoint_every: int = 200
     """Write a checkpoint every this many training episodes (0: only at the end)."""
+    checkpoint_replay: bool = True
+    """Checkpoints hold the replay buffer, so that a resumed run continues exactly; False keeps
+    them small and a resumed run refills its replay."""
     threads: int = 0
     """torch intra-op threads (0: torch's default)."""
     gif: bool = True
@@ -116,8 +119,9 @@ class TrainConfig:
         for name in ("gamma", "tau", "gae_lambda"):
             if getattr(self, name) > 1:
                 raise ValueError(f"TrainConfig.{name} must be <= 1, got {getattr(self, name)!r}")
-        if not isinstance(self.relative_positions, bool):
-            raise ValueError(f"TrainConfig.relative_positions must be true or false, got {self.relative_positions!r}")
+        for name in ("relative_positions", "adaptive_alpha", "checkpoint_replay", "gif"):
+            if not isinstance(getattr(self, name), bool):
+                raise ValueError(f"TrainConfig.{name} must be true or false, got {getattr(self, name)!r}")
         if self.hidden_dtype not in ("float16", "bfloat16", "float32"):
             raise ValueError(f"TrainConfig.hidden_dtype must be one of 'float16', 'bfloat16', 'float32', got {self.hidden_dtype!r}")
         if self.buffer_capacity < self.num_envs * self.env.horizon:

@@ -70,10 +70,11 @@ def load_checkpoint(path: Path, map_location: str | torch.device = "cpu") -> dic
     try:
         payload = torch.load(path, map_location=map_location, weights_only=True)
     except Exception as exc:  # torch raises UnpicklingError, RuntimeError, EOFError... on bad files
-        first = str(exc).strip().splitlines()[0] if str(exc).strip() else type(exc).__name__
-        if "weights_only" in str(exc) or "Unsupported global" in str(exc):
-            raise ValueError(f"checkpoint {path} holds pickled objects, refused (state dicts only): {first}") from None
-        raise ValueError(f"checkpoint {path} is truncated or corrupt ({type(exc).__name__}: {first})") from None
+        text = " ".join(str(exc).split())
+        detail = text.split("WeightsUnpickler error: ", 1)[-1].split(". ")[0] if text else type(exc).__name__
+        if "Unsupported global" in text:
+            raise ValueError(f"checkpoint {path} holds pickled objects, refused (state dicts only): {detail}") from None
+        raise ValueError(f"checkpoint {path} is truncated or corrupt ({type(exc).__name__}: {detail[:160]})") from None
     if not isinstance(payload, dict) or payload.get("format") != CHECKPOINT_FORMAT:
         raise ValueError(f"checkpoint {path} is not an {CHECKPOINT_FORMAT} file")
     return payload

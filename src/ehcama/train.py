@@ -15,8 +15,11 @@ A run directory holds::
 from __future__ import annotations
 
 import csv
+import io
+import json
 import logging
 import math
+import shutil
 import time
 from dataclasses import asdict
 from pathlib import Path
@@ -32,8 +35,9 @@ from ehcama.buffer import GraphReplayBuffer
 from ehcama.config import TrainConfig
 from ehcama.envs.policies import make_policy
 from ehcama.envs.recon import ReconEnv, resolve_device
+from ehcama.errors import NonFiniteError
 from ehcama.evaluation import METRICS, run_episodes
-from ehcama.io import atomic_write_json, atomic_write_text, save_checkpoint
+from ehcama.io import atomic_write_json, atomic_write_text, load_checkpoint, save_checkpoint
 from ehcama.stats import summarize
 
 log = logging.getLogger("ehcama.train")
@@ -42,20 +46,17 @@ EVAL_SEED_OFFSET = 1_000_003
 """Evaluation environments use ``seed + EVAL_SEED_OFFSET``: never the training episodes."""
 
 
-class NonFiniteError(RuntimeError):
-    """A loss or a parameter became NaN or infinite."""
-
-
 class CsvLog:
     """Append-only CSV with a fixed header, flushed after each row."""
 
     def __init__(self, path: Path, fields: list[str]) -> None:
         self.fields = fields
-        new = not path.exists()
+        new = not path.exists() or path.stat().st_size == 0
         self.handle = open(path, "a", newline="")  # noqa: SIM115 - kept open for the run
         self.writer = csv.DictWriter(self.handle, fieldnames=fields, extrasaction="ignore")
         if new:
             self.writer.writeheader()
+            self.handle.flush()
 
     def write(self, row: dict[str, Any]) -> None:
         self.writer.writerow({k: row.get(k, "") for k in self.fields})
@@ -122,6 +123,10 @@ class Trainer:
         self.update_debt = 0.0
         self.last_stats: dict[str, float] = {}
         self._last_eval = -1
+        self._next_eval = float(cfg.eval_every or math.inf)
+        self._next_ckpt = float(cfg.checkpoint_every or math.inf)
+        self._wall_offset = 0.0
+        self._start = time.perf_counter()
 
     # ------------------------------------------------------------------ one update
     def update(self) -> None:
@@ -180,73 +185,181 @@ class Trainer:
         return summarize(per_episode, seed=self.cfg.seed)
 
     # ------------------------------------------------------------------ checkpoints
-    def checkpoint(self) -> None:
-        payload = {
+    @property
+    def checkpoint_path(self) -> Path:
+        return self.run_dir / "checkpoints" / "last.pt"
+
+    def state_dict(self) -> dict[str, Any]:
+        """Everything needed to continue the run exactly (on the CPU, bit for bit)."""
+        return {
             "version": __version__,
             "config": self.cfg.to_dict(),
             "learner": self.learner.state_dict(),
             "optimizers": {k: o.state_dict() for k, o in self.optimizers.items()},
-            "counters": {"episodes": self.episodes, "timeslots": self.timeslots, "updates": self.updates},
+            "counters": {
+                "episodes": self.episodes, "timeslots": self.timeslots, "updates": self.updates,
+                "update_debt": self.update_debt, "last_eval": self._last_eval,
+                "next_eval": self._next_eval, "next_checkpoint": self._next_ckpt, "wall": self._wall(),
+            },  # fmt: skip
+            "last_stats": dict(self.last_stats),
+            "rng": {"act": self.act_gen.get_state(), "sample": self.sample_gen.get_state(), "torch": torch.get_rng_state()},
+            "env": self.env.state_dict(),
+            "hidden": {k: v.clone() for k, v in self._hidden.items()},
+            "buffer": self.buffer.state_dict() if self.cfg.checkpoint_replay else None,
         }
-        save_checkpoint(self.run_dir / "checkpoints" / "last.pt", payload)
 
-    # ------------------------------------------------------------------ the loop
-    def _prepare_dir(self) -> None:
-        if (self.run_dir / "config.json").exists():
-            raise ValueError(f"{self.run_dir} already holds a run; choose another --out")
+    def load_state_dict(self, payload: dict[str, Any]) -> None:
+        """Restore :meth:`state_dict` (a checkpoint of this run's config)."""
+        if payload.get("config") != self.cfg.to_dict():
+            raise ValueError(f"{self.checkpoint_path} was written with a different config than {self.run_dir / 'config.json'}")
+        try:
+            self.learner.load_state_dict(payload["learner"])
+            for name, opt in self.optimizers.items():
+                opt.load_state_dict(payload["optimizers"][name])
+            c = payload["counters"]
+            self.episodes, self.timeslots, self.updates = int(c["episodes"]), int(c["timeslots"]), int(c["updates"])
+            self.update_debt, self._last_eval = float(c["update_debt"]), int(c["last_eval"])
+            self._next_eval, self._next_ckpt, self._wall_offset = float(c["next_eval"]), float(c["next_checkpoint"]), float(c["wall"])
+            self.last_stats = {k: float(v) for k, v in payload["last_stats"].items()}
+            self.act_gen.set_state(payload["rng"]["act"].cpu())
+            self.sample_gen.set_state(payload["rng"]["sample"].cpu())
+            torch.set_rng_state(payload["rng"]["torch"].cpu())
+            self.env.load_state_dict(payload["env"])
+            self._obs = self.env.observation
+            self._hidden = {k: v.to(self.device) for k, v in payload["hidden"].items()}
+            if payload["buffer"] is not None:
+                self.buffer.load_state_dict(payload["buffer"])
+            else:  # the replay was left out of the checkpoint: refill it (warm-up again)
+                log.warning("checkpoint holds no replay: continuing with an empty replay (not an exact resume)")
+                self.buffer.start(self._obs, self._hidden)
+                self.update_debt = 0.0
+        except (KeyError, TypeError, RuntimeError) as exc:
+            first = str(exc).strip().splitlines()[0] if str(exc).strip() else type(exc).__name__
+            raise ValueError(f"{self.checkpoint_path} does not match this run ({type(exc).__name__}: {first})") from None
+
+    def checkpoint(self) -> None:
+        """Write ``checkpoints/last.pt`` atomically, after checking that every parameter is finite."""
+        for name, param in self.learner.named_parameters():
+            if not torch.isfinite(param).all():
+                raise NonFiniteError(f"parameter {name!r} is not finite at update {self.updates}; last good checkpoint kept")
+        try:
+            save_checkpoint(self.checkpoint_path, self.state_dict())
+        except OSError as exc:
+            raise ValueError(
+                f"cannot write the checkpoint {self.checkpoint_path}: {exc.strerror}; the last good one is intact, "
+                f"free space and run `ehcama train --resume {self.run_dir}`"
+            ) from None
+
+    def _wall(self) -> float:
+        return self._wall_offset + time.perf_counter() - self._start
+
+    # ------------------------------------------------------------------ the run directory
+    def _prepare_dir(self, resume: bool) -> bool:
+        """Create (or, resuming, check) the run directory; True when a checkpoint is resumed."""
+        config_path = self.run_dir / "config.json"
+        if resume:
+            if not config_path.is_file():
+                raise ValueError(f"{self.run_dir} is not a run directory (no config.json)")
+        elif config_path.exists():
+            raise ValueError(f"{self.run_dir} already holds a run; choose another --out or --resume it")
         try:
             (self.run_dir / "checkpoints").mkdir(parents=True, exist_ok=True)
-            atomic_write_json(self.run_dir / "config.json", describe_run(self.cfg))
+            if not resume:
+                atomic_write_json(config_path, describe_run(self.cfg))
+            probe = self.run_dir / "checkpoints" / ".write-probe"
+            probe.write_bytes(b"ok")
+            probe.unlink()
         except OSError as exc:
             raise ValueError(f"cannot write the run directory {self.run_dir}: {exc.strerror}") from None
+        need = self._checkpoint_bytes()
+        free = shutil.disk_usage(self.run_dir).free
+        if free < 2 * need:
+            raise ValueError(
+                f"not enough free space in {self.run_dir}: checkpoints need about {need / 2**20:.0f} MiB "
+                f"(twice that while one is written), {free / 2**20:.0f} MiB free; free space or set checkpoint_replay=false"
+            )
         handler = logging.FileHandler(self.run_dir / "train.log")
         handler.setFormatter(logging.Formatter("%(asctime)s %(levelname)s %(message)s"))
         log.addHandler(handler)
         log.setLevel(logging.INFO)
         self._log_handler = handler
+        return resume and self.checkpoint_path.is_file()
 
-    def train(self) -> dict[str, Any]:
-        """Run the whole budget; returns the final evaluation (also written to eval.json)."""
+    def _checkpoint_bytes(self) -> int:
+        params = sum(p.numel() * p.element_size() for p in self.learner.parameters())
+        replay = self.buffer.nbytes() if self.cfg.checkpoint_replay else 0
+        return 4 * params + replay  # networks, targets and two Adam moments, plus the replay
+
+    def _truncate_logs(self) -> None:
+        """Drop the log rows a killed process wrote after its last checkpoint."""
+        for name in ("metrics.csv", "eval.csv"):
+            path = self.run_dir / name
+            if not path.is_file():
+                continue
+            with open(path, newline="") as handle:
+                rows = list(csv.DictReader(handle))
+                fields = list(rows[0].keys()) if rows else None
+            if fields is None:
+                continue
+            keep = [r for r in rows if float(r["episode"]) <= self.episodes]
+            buf = io.StringIO()
+            writer = csv.DictWriter(buf, fieldnames=fields)
+            writer.writeheader()
+            writer.writerows(keep)
+            atomic_write_text(path, buf.getvalue())
+
+    # ------------------------------------------------------------------ the loop
+    def train(self, resume: bool = False) -> dict[str, Any]:
+        """Run the whole budget (or, with ``resume``, continue from the last checkpoint);
+        returns the final evaluation (also written to eval.json)."""
         from torch.utils.tensorboard import SummaryWriter
 
         cfg = self.cfg
-        self._prepare_dir()
-        log.info("training %s on %d UAVs, preset %s, seed %d, device %s", cfg.method, cfg.env.num_uavs, cfg.preset, cfg.seed, self.device)
+        resumed = self._prepare_dir(resume)
+        self._start = time.perf_counter()
+        if resumed:
+            self.load_state_dict(load_checkpoint(self.checkpoint_path, map_location=self.device))
+            self._truncate_logs()
+            log.info("resumed %s at %d episodes from %s", cfg.method, self.episodes, self.checkpoint_path)
+        else:
+            for name in ("metrics.csv", "eval.csv"):  # a resume before the first checkpoint starts over
+                (self.run_dir / name).unlink(missing_ok=True)
+            self.start_collection()
+            log.info("training %s on %d UAVs, preset %s, seed %d, device %s", cfg.method, cfg.env.num_uavs, cfg.preset, cfg.seed, self.device)
         train_csv = CsvLog(self.run_dir / "metrics.csv", TRAIN_FIELDS)
         eval_csv = CsvLog(self.run_dir / "eval.csv", EVAL_FIELDS)
-        writer = SummaryWriter(str(self.run_dir / "tb"))
-        start = time.perf_counter()
-        bar = tqdm(total=cfg.episodes, unit="ep", disable=not self.progress, dynamic_ncols=True, desc=cfg.method)
-        self.start_collection()
-        next_eval = cfg.eval_every or math.inf
-        next_ckpt = cfg.checkpoint_every or math.inf
+        writer = SummaryWriter(str(self.run_dir / "tb"), purge_step=self.episodes + 1 if resumed else None)
+        bar = tqdm(total=cfg.episodes, initial=self.episodes, unit="ep", disable=not self.progress, dynamic_ncols=True, desc=cfg.method)
         try:
             while self.episodes < cfg.episodes:
                 done, info = self.step()
-                if "episode" in info:
-                    finished = int(done.sum())
-                    self.episodes += finished
-                    ep = {k: v[done].mean().item() for k, v in info["episode"].items()}
-                    row = {"episode": self.episodes, "timeslot": self.timeslots, "updates": self.updates,
-                           "wall": round(time.perf_counter() - start, 2), **ep, **self.last_stats}  # fmt: skip
-                    train_csv.write(row)
-                    for k, v in {**ep, **self.last_stats}.items():
-                        writer.add_scalar(f"train/{k}", v, self.episodes)
-                    bar.update(finished)
-                    bar.set_postfix(cfe=f"{ep['cfe']:.3f}", ret=f"{ep['return']:.1f}", refresh=False)
-                    if self.episodes >= next_eval:
-                        self._periodic_eval(eval_csv, writer)
-                        next_eval += cfg.eval_every
-                    if self.episodes >= next_ckpt:
-                        self.checkpoint()
-                        next_ckpt += cfg.checkpoint_every
+                if "episode" not in info:
+                    continue
+                finished = int(done.sum())
+                self.episodes += finished
+                ep = {k: v[done].mean().item() for k, v in info["episode"].items()}
+                row = {"episode": self.episodes, "timeslot": self.timeslots, "updates": self.updates,
+                       "wall": round(self._wall(), 2), **ep, **self.last_stats}  # fmt: skip
+                train_csv.write(row)
+                for k, v in {**ep, **self.last_stats}.items():
+                    writer.add_scalar(f"train/{k}", v, self.episodes)
+                bar.update(finished)
+                bar.set_postfix(cfe=f"{ep['cfe']:.3f}", ret=f"{ep['return']:.1f}", refresh=False)
+                if self.episodes >= self._next_eval:
+                    self._periodic_eval(eval_csv, writer)
+                    self._next_eval += cfg.eval_every
+                if self.episodes >= self._next_ckpt:
+                    self._next_ckpt += cfg.checkpoint_every
+                    self.checkpoint()
             self.checkpoint()
         finally:
             bar.close()
             train_csv.close()
             writer.flush()
             writer.close()
-        wall = time.perf_counter() - start
+            if not (self.run_dir / "eval.json").exists() and self.episodes < cfg.episodes:
+                log.info("stopped at %d episodes; the last checkpoint is %s", self.episodes, self.checkpoint_path)
+        wall = self._wall()
         log.info("trained %d episodes, %d timeslots, %d updates in %.1f s", self.episodes, self.timeslots, self.updates, wall)
         result = self.finish(eval_csv, wall)
         eval_csv.close()
@@ -315,3 +428,15 @@ def results_markdown(rows: dict[str, dict[str, dict[str, float]]], episodes: int
 def train(cfg: TrainConfig, run_dir: Path, progress: bool = True) -> dict[str, Any]:
     """Train ``cfg`` into ``run_dir`` and return its final evaluation."""
     return Trainer(cfg, run_dir, progress=progress).train()
+
+
+def resume(run_dir: Path, progress: bool = True) -> dict[str, Any]:
+    """Continue the run in ``run_dir`` from its last checkpoint (or start it over when it was
+    killed before the first one); returns its final evaluation."""
+    from ehcama.agent import read_run_config
+
+    run_dir = Path(run_dir)
+    cfg = read_run_config(run_dir)
+    if (run_dir / "eval.json").is_file():
+        return json.loads((run_dir / "eval.json").read_text())
+    return Trainer(cfg, run_dir, progress=progress).train(resume=True)

@@ -10,7 +10,7 @@ import pytest
 import torch
 
 from ehcama.agent import AgentController, load_learner
-from ehcama.algos import METHODS, MaxEntropyLearner
+from ehcama.algos import MaxEntropyLearner
 from ehcama.config import preset
 from ehcama.envs import ReconConfig, ReconEnv
 from ehcama.train import Trainer
@@ -159,15 +159,6 @@ def test_run_directory_contents(tmp_path):
         assert policy in table
     with pytest.raises(ValueError, match="already holds a run"):
         Trainer(cfg, run, progress=False).train()
-
-
-@pytest.mark.parametrize("method", sorted(METHODS))
-def test_smoke_training_of_every_registered_method(tmp_path, method):
-    cfg = replace(preset("smoke", method=method), device="cpu", episodes=8, eval_every=0, final_eval_episodes=2)
-    result = Trainer(cfg, tmp_path / method, progress=False).train()
-    assert result["updates"] > 0
-    ours = result["results"][f"{method} (mean action)"]
-    assert all(torch.isfinite(torch.tensor(v["mean"])) for v in ours.values())
 
 
 @pytest.mark.slow

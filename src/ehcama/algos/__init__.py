@@ -2,18 +2,30 @@
 
 from __future__ import annotations
 
+from collections.abc import Callable
+
 from ehcama.algos.base import Learner
+from ehcama.algos.ddpg import DeterministicLearner
 from ehcama.algos.maxent import MaxEntropyLearner
 from ehcama.algos.registry import METHODS, MethodSpec, get_method, register
 from ehcama.config import TrainConfig
 
-__all__ = ["METHODS", "Learner", "MaxEntropyLearner", "MethodSpec", "build_learner", "get_method", "register"]
+__all__ = [
+    "LEARNERS", "METHODS", "DeterministicLearner", "Learner", "MaxEntropyLearner", "MethodSpec",
+    "build_learner", "get_method", "register",
+]  # fmt: skip
+
+LEARNERS: dict[str, Callable[[MethodSpec, TrainConfig, int | None], Learner]] = {
+    "maxent": MaxEntropyLearner,
+    "ddpg": DeterministicLearner,
+}
+"""The learner class of each ``MethodSpec.learner``."""
 
 
 def build_learner(cfg: TrainConfig) -> Learner:
     """The learner of ``cfg.method``, with networks sized for ``cfg``."""
     spec = get_method(cfg.method)
     flat_dim = cfg.env.flat_dim if spec.obs_mode == "flat" else None
-    if spec.learner == "maxent":
-        return MaxEntropyLearner(spec, cfg, flat_dim)
-    raise ValueError(f"method {spec.name!r}: learner {spec.learner!r} is not implemented")
+    if spec.learner not in LEARNERS:
+        raise ValueError(f"method {spec.name!r}: learner {spec.learner!r} is not implemented")
+    return LEARNERS[spec.learner](spec, cfg, flat_dim)

@@ -23,6 +23,8 @@ from ehcama.envs.obs import ReconObs
 from ehcama.nn import Actor, build_actor, build_critic
 
 Hidden = dict[str, Tensor]
+ACT_DIM = 2
+"""Action dimension of a UAV (acceleration in x and y)."""
 
 
 @contextmanager
@@ -54,7 +56,9 @@ def soft_update(target: nn.Module, source: nn.Module, tau: float) -> None:
 class Learner(nn.Module):
     """Base of the off-policy learners.
 
-    Subclasses build ``self.actor`` and ``self.critics`` and implement :meth:`losses`.
+    Builds the actor, ``num_critics`` critics and their target copies from the spec, and the
+    critic-side pieces every learner shares (:meth:`critic_loss`, :meth:`policy_q`,
+    :meth:`target_q`); subclasses write the target and the actor loss in :meth:`losses`.
     """
 
     #: whether the learner trains from the replay buffer (False: on-policy rollouts)
@@ -68,8 +72,11 @@ class Learner(nn.Module):
         net = dict(kind=kind, hidden=cfg.hidden, heads=cfg.heads, communication=spec.communication,
                    recurrent=spec.recurrent, flat_dim=flat_dim, relative=cfg.relative_positions,
                    relative_scale=cfg.env.area / cfg.env.obs_range)  # fmt: skip
-        self.actor: Actor = build_actor(policy=spec.policy, **net)  # type: ignore[arg-type]
-        self.critics = nn.ModuleList([build_critic(**net) for _ in range(num_critics)])  # type: ignore[arg-type]
+        self.actor: Actor = build_actor(policy=spec.policy, act_dim=ACT_DIM, **net)  # type: ignore[arg-type]
+        extra = ACT_DIM if spec.critic_sees_actions else 0
+        self.critics = nn.ModuleList(
+            [build_critic(uav_extra_dim=extra, act_dim=ACT_DIM, **net) for _ in range(num_critics)]  # type: ignore[arg-type]
+        )
         self.target_actor = copy.deepcopy(self.actor).requires_grad_(False)
         self.target_critics = copy.deepcopy(self.critics).requires_grad_(False)
 
@@ -103,10 +110,61 @@ class Learner(nn.Module):
         for i, critic in enumerate(self.critics):
             key = f"critic{i + 1}"
             if critic.hidden_size:  # type: ignore[union-attr]
-                new[key] = critic(obs, action, hidden[key])[1]
+                new[key] = critic(obs, action, hidden[key], self.critic_extra(action))[1]
             else:
                 new[key] = hidden[key]
         return action, new
+
+    # ------------------------------------------------------------------ critics
+    def critic_extra(self, joint_action: Tensor) -> Tensor | None:
+        """What the critics' encoder sees besides the observation: the actions of all UAVs
+        ``(b, N, A)`` when the spec's critic sees the observed UAVs' actions, else None."""
+        return joint_action if self.spec.critic_sees_actions else None
+
+    def target_q(self, obs: ReconObs, action: Tensor, hidden: Hidden) -> Tensor:
+        """``min_c Q'_c(o, a, h^Qc)`` over the target critics, ``(b, N)``, for the joint action
+        ``action`` (one critic: just its value)."""
+        return q_min(self.target_critics, obs, action, hidden, self.critic_extra(action))
+
+    def critic_loss(self, batch: ReplayBatch, y: Tensor) -> tuple[Tensor, list[Tensor], list[Tensor]]:
+        """Sum over the critics of the mean over UAVs and timeslots of ``(y - Q_c(o, a, h))^2``
+        at the stored (joint) actions.
+
+        Returns:
+            ``(loss, [Q_c (b, N)], [encoder features of each critic])``; the features serve
+            :meth:`policy_q` when the encoder does not see actions.
+        """
+        h, extra = batch.hidden, self.critic_extra(batch.action)
+        features = [critic.encoder(batch.obs, extra) for critic in self.critics]
+        qs = [
+            critic.from_features(f, batch.action, h[f"critic{i + 1}"])[0]
+            for i, (critic, f) in enumerate(zip(self.critics, features, strict=True))
+        ]
+        return torch.stack([(q - y).square().mean() for q in qs]).sum(), qs, features
+
+    def policy_q(self, batch: ReplayBatch, action: Tensor, features: list[Tensor]) -> Tensor:
+        """``min_c Q_c(o, a, h)`` at the current policy's actions ``action (b, N, A)``, the critics
+        frozen: the actor loss reaches the critics' action input only.
+
+        Without action inputs to the encoder, the critic loss's ``features`` are reused
+        (detached). A critic that sees the observed UAVs' actions (HAMA) re-encodes the
+        observation with the current policy's actions of all UAVs, detached there: the gradient
+        flows into each UAV's own action through the critic's action encoder only (as in MADDPG,
+        where agent i's actor loss differentiates ``Q_i`` with respect to ``a_i`` only; a UAV's
+        own action also sits, detached, in its own local state in the encoder, since the
+        diagonal of ``A^O`` is True). Without the detach, every UAV's action would be pushed
+        to raise its observers' Q-values as well.
+        """
+        h = batch.hidden
+        with frozen(self.critics):
+            if self.spec.critic_sees_actions:
+                extra = action.detach()
+                features = [critic.encoder(batch.obs, extra) for critic in self.critics]
+            qs = [
+                critic.from_features(f.detach(), action, h[f"critic{i + 1}"])[0]
+                for i, (critic, f) in enumerate(zip(self.critics, features, strict=True))
+            ]
+        return torch.stack(qs).amin(0)
 
     # ------------------------------------------------------------------ learning
     def param_groups(self) -> dict[str, list[nn.Parameter]]:
@@ -126,7 +184,7 @@ class Learner(nn.Module):
         return {}
 
 
-def q_min(critics: nn.ModuleList, obs: ReconObs, action: Tensor, hidden: Hidden) -> Tensor:
-    """``min_c Q_c(o, a, h^Qc)`` over the critics, ``(b, N)``."""
-    qs = [c(obs, action, hidden[f"critic{i + 1}"])[0] for i, c in enumerate(critics)]
+def q_min(critics: nn.ModuleList, obs: ReconObs, action: Tensor, hidden: Hidden, uav_extra: Tensor | None = None) -> Tensor:
+    """``min_c Q_c(o, a, h^Qc)`` over the critics, ``(b, N)`` (``uav_extra``: see :class:`Critic`)."""
+    qs = [c(obs, action, hidden[f"critic{i + 1}"], uav_extra)[0] for i, c in enumerate(critics)]
     return torch.stack(qs).amin(0)

@@ -17,7 +17,7 @@ import math
 import torch
 from torch import Tensor, nn
 
-from ehcama.algos.base import Learner, frozen, q_min
+from ehcama.algos.base import Learner
 from ehcama.algos.registry import MethodSpec
 from ehcama.buffer import ReplayBatch
 from ehcama.config import TrainConfig
@@ -55,29 +55,16 @@ class MaxEntropyLearner(Learner):
         with torch.no_grad():
             nh = batch.next_hidden
             next_action, next_logp, _ = self.target_actor.act(batch.next_obs, nh["actor"], generator=generator)
-            v_next = q_min(self.target_critics, batch.next_obs, next_action, nh)
             assert next_logp is not None
-            v_next = v_next - self.alpha * next_logp
+            v_next = self.target_q(batch.next_obs, next_action, nh) - self.alpha * next_logp
             return batch.reward + self.cfg.gamma * v_next
 
     def losses(self, batch: ReplayBatch, generator: torch.Generator | None) -> tuple[dict[str, Tensor], dict[str, float]]:
-        h = batch.hidden
         y = self.critic_target(batch, generator)
-        features = [critic.encoder(batch.obs) for critic in self.critics]
-        qs = [
-            critic.from_features(f, batch.action, h[f"critic{i + 1}"])[0]
-            for i, (critic, f) in enumerate(zip(self.critics, features, strict=True))
-        ]
-        critic_loss = torch.stack([(q - y).square().mean() for q in qs]).sum()
-
-        action, logp, _ = self.actor.act(batch.obs, h["actor"], generator=generator)
+        critic_loss, qs, features = self.critic_loss(batch, y)
+        action, logp, _ = self.actor.act(batch.obs, batch.hidden["actor"], generator=generator)
         assert logp is not None
-        with frozen(self.critics):  # the actor loss reaches the critics' action input only
-            q_pi = torch.stack([
-                critic.from_features(f.detach(), action, h[f"critic{i + 1}"])[0]
-                for i, (critic, f) in enumerate(zip(self.critics, features, strict=True))
-            ]).amin(0)
-        actor_loss = (self.alpha * logp - q_pi).mean()
+        actor_loss = (self.alpha * logp - self.policy_q(batch, action, features)).mean()
         losses = {"critic": critic_loss, "actor": actor_loss}
         if self.adaptive:
             losses["alpha"] = -(self.log_alpha * (logp.detach() + self.target_entropy)).mean()

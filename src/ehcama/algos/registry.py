@@ -26,9 +26,13 @@ class MethodSpec:
         communication: second HGAT layer over the communication graph (hgat only).
         policy: "gaussian" (tanh-squashed, stochastic) or "deterministic" (tanh, with Gaussian
             exploration noise).
-        learner: "maxent" (soft actor-critic with twin critics), "ddpg", "a2c" or "maddpg".
+        learner: "maxent" (soft actor-critic with twin critics), "ddpg" (deterministic actor,
+            one critic), "a2c" or "maddpg".
         sharing: one network shared by all UAVs (transfers to any N) or one per UAV.
         alpha: entropy temperature override (None: the config's); 0 disables the entropy term.
+        critic_sees_actions: the critic's graph encoder also sees the actions of the UAVs each
+            UAV observes (HAMA): every UAV's action is appended to its local state, so a UAV's
+            critic attends over its observed neighbours' actions (hgat only).
         summary: one line on how it differs from EHCAMA.
     """
 
@@ -40,6 +44,7 @@ class MethodSpec:
     learner: LearnerKind
     sharing: bool = True
     alpha: float | None = None
+    critic_sees_actions: bool = False
     summary: str = ""
 
     @property
@@ -76,6 +81,9 @@ def register(spec: MethodSpec) -> MethodSpec:
         raise ValueError(f"method {spec.name!r} is registered already")
     if spec.communication and spec.encoder != "hgat":
         raise ValueError(f"method {spec.name!r}: communication needs the hgat encoder")
+    if spec.critic_sees_actions and spec.encoder != "hgat":
+        # the flat vector has no per-neighbour slot to put an observed UAV's action in
+        raise ValueError(f"method {spec.name!r}: critic_sees_actions needs the hgat encoder")
     METHODS[spec.name] = spec
     return spec
 
@@ -96,4 +104,23 @@ register(MethodSpec(
 register(MethodSpec(
     name="variant-a", encoder="hgat", recurrent=True, communication=True, policy="gaussian", learner="maxent",
     alpha=0.0, summary="EHCAMA with the entropy term disabled (alpha = 0)",
+))  # fmt: skip
+register(MethodSpec(
+    name="dhcama", encoder="hgat", recurrent=True, communication=True, policy="deterministic", learner="ddpg",
+    summary="EHCAMA's networks with a deterministic tanh actor, one critic and DDPG-style learning "
+            "with Gaussian exploration noise",
+))  # fmt: skip
+register(MethodSpec(
+    name="ddpg", encoder="flat", recurrent=False, communication=False, policy="deterministic", learner="ddpg",
+    summary="DDPG: shared MLP actor and critic on the flat observation vector, Gaussian exploration noise",
+))  # fmt: skip
+register(MethodSpec(
+    name="sac", encoder="flat", recurrent=False, communication=False, policy="gaussian", learner="maxent",
+    summary="SAC: shared MLP actor and twin critics on the flat observation vector, alpha from the config",
+))  # fmt: skip
+register(MethodSpec(
+    name="hama", encoder="hgat", recurrent=False, communication=False, policy="deterministic", learner="ddpg",
+    critic_sees_actions=True,
+    summary="HAMA: HGAT actor and critic over the observation graph only (no GRU, no communication); "
+            "the critic also sees the observed UAVs' actions",
 ))  # fmt: skip

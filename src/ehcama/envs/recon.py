@@ -415,6 +415,26 @@ class ReconEnv:
             raise RuntimeError("call reset() first")
         return self._obs
 
+    _STATE_FIELDS = ("uav_pos", "uav_vel", "poi_pos", "t", "poi_cover_time", "coverage_sum", "energy_sum", "return_sum")
+
+    def state_dict(self) -> dict[str, Tensor]:
+        """Everything needed to continue exactly: physical state, episode sums, generator."""
+        out = {name: getattr(self, name).clone() for name in self._STATE_FIELDS}
+        out["generator"] = self.generator.get_state()
+        return out
+
+    def load_state_dict(self, state: dict[str, Tensor]) -> None:
+        """Restore :meth:`state_dict` (same config and num_envs) and recompute the observation."""
+        for name in self._STATE_FIELDS:
+            current = getattr(self, name)
+            value = state.get(name)
+            if not isinstance(value, Tensor) or value.shape != current.shape:
+                got = tuple(value.shape) if isinstance(value, Tensor) else type(value).__name__
+                raise ValueError(f"ReconEnv state {name!r} must have shape {tuple(current.shape)}, got {got}")
+            setattr(self, name, value.to(device=self.device, dtype=current.dtype).clone())
+        self.generator.set_state(state["generator"].cpu())
+        self._obs = self._observe_and_score(compute_reward=False)[0]
+
     def state(self) -> dict[str, Tensor]:
         """A copy of the physical state, in the format ``reset(state=...)`` accepts."""
         return {"uav_pos": self.uav_pos.clone(), "uav_vel": self.uav_vel.clone(), "poi_pos": self.poi_pos.clone()}

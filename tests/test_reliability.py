@@ -1,0 +1,353 @@
+"""Runs that survive faults and bad input: resume after SIGKILL, safe checkpoints, validation."""
+
+from __future__ import annotations
+
+import csv
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+from dataclasses import replace
+from pathlib import Path
+
+import pytest
+import torch
+
+from ehcama.cli import main
+from ehcama.config import preset
+from ehcama.errors import NonFiniteError
+from ehcama.io import CHECKPOINT_FORMAT, load_checkpoint
+from ehcama.train import Trainer
+
+SMOKE_ARGS = ["--preset", "smoke", "--episodes", "24", "--device", "cpu", "--no-progress",
+              "--set", "checkpoint_every=4", "--set", "eval_every=8", "--set", "final_eval_episodes=4"]  # fmt: skip
+
+
+def rows(path: Path) -> list[dict[str, str]]:
+    with open(path) as handle:
+        return [{k: v for k, v in r.items() if k != "wall"} for r in csv.DictReader(handle)]
+
+
+def results(run: Path) -> dict:
+    return json.loads((run / "eval.json").read_text())["results"]
+
+
+def run_cli(capsys, *args: str) -> tuple[int, str, str]:
+    code = main(list(args))
+    out, err = capsys.readouterr()
+    return code, out, err
+
+
+@pytest.fixture(scope="module")
+def reference_run(tmp_path_factory) -> Path:
+    """An uninterrupted smoke run that the interrupted ones must reproduce."""
+    run = tmp_path_factory.mktemp("reference") / "run"
+    assert main(["train", *SMOKE_ARGS, "--out", str(run)]) == 0
+    return run
+
+
+def test_sigkill_then_resume_ends_like_an_uninterrupted_run(tmp_path, capsys, reference_run):
+    run = tmp_path / "run"
+    proc = subprocess.Popen(
+        [sys.executable, "-m", "ehcama.cli", "train", *SMOKE_ARGS, "--out", str(run)],
+        stdout=subprocess.DEVNULL, stderr=subprocess.PIPE,
+    )  # fmt: skip
+    checkpoint = run / "checkpoints" / "last.pt"
+    deadline = time.monotonic() + 120
+    episodes = 0
+    while time.monotonic() < deadline and proc.poll() is None:
+        if checkpoint.is_file():
+            episodes = load_checkpoint(checkpoint)["counters"]["episodes"]
+            if episodes >= 4:
+                break
+        time.sleep(0.02)
+    assert proc.poll() is None, f"the run ended before it could be killed: {proc.stderr.read().decode()[-500:]}"
+    os.kill(proc.pid, signal.SIGKILL)
+    proc.wait()
+    assert 4 <= episodes < 24 and not (run / "eval.json").exists()
+    code, out, err = run_cli(capsys, "train", "--resume", str(run), "--no-progress")
+    assert code == 0, err
+    assert results(run) == results(reference_run)
+    assert rows(run / "metrics.csv") == rows(reference_run / "metrics.csv")
+    assert rows(run / "eval.csv") == rows(reference_run / "eval.csv")
+    # a finished run resumes to its result without training again
+    assert run_cli(capsys, "train", "--resume", str(run))[0] == 0
+
+
+def test_resume_in_process_from_every_checkpoint_is_exact(tmp_path):
+    cfg = replace(preset("smoke"), device="cpu", episodes=16, checkpoint_every=4, eval_every=8, final_eval_episodes=4)
+    full = tmp_path / "full"
+    Trainer(cfg, full, progress=False).train()
+
+    class Stop(Exception):
+        pass
+
+    part = tmp_path / "part"
+    trainer = Trainer(cfg, part, progress=False)
+    original = trainer.checkpoint
+    calls = []
+
+    def checkpoint_then_die() -> None:
+        original()
+        calls.append(1)
+        if len(calls) == 2:  # killed right after the checkpoint at 8 episodes
+            raise Stop
+
+    trainer.checkpoint = checkpoint_then_die  # type: ignore[method-assign]
+    with pytest.raises(Stop):
+        trainer.train()
+    Trainer(cfg, part, progress=False).train(resume=True)
+    assert results(part) == results(full)
+    assert rows(part / "metrics.csv") == rows(full / "metrics.csv")
+
+
+def test_resume_without_the_replay_continues_and_says_so(tmp_path, caplog):
+    cfg = replace(preset("smoke"), device="cpu", episodes=12, checkpoint_every=4, checkpoint_replay=False, final_eval_episodes=2)
+    trainer = Trainer(cfg, tmp_path / "run", progress=False)
+    original = trainer.checkpoint
+
+    def die_after_first() -> None:
+        original()
+        raise KeyboardInterrupt
+
+    trainer.checkpoint = die_after_first  # type: ignore[method-assign]
+    with pytest.raises(KeyboardInterrupt):
+        trainer.train()
+    assert load_checkpoint(tmp_path / "run" / "checkpoints" / "last.pt")["buffer"] is None
+    result = Trainer(cfg, tmp_path / "run", progress=False).train(resume=True)
+    assert result["train_episodes"] == 12
+    assert "not an exact resume" in caplog.text
+
+
+# ---------------------------------------------------------------------------- checkpoints
+class Hostile:
+    """Unpickling this would create a file: a stand-in for arbitrary code execution."""
+
+    def __init__(self, marker: str) -> None:
+        self.marker = marker
+
+    def __reduce__(self):
+        return (Path.touch, (Path(self.marker),))
+
+
+def test_a_hostile_pickle_in_a_checkpoint_never_runs(tmp_path, capsys, reference_run):
+    marker = tmp_path / "pwned"
+    path = tmp_path / "evil.pt"
+    torch.save({"format": CHECKPOINT_FORMAT, "learner": Hostile(str(marker))}, path)
+    with pytest.raises(ValueError, match="holds pickled objects, refused"):
+        load_checkpoint(path)
+    assert not marker.exists()
+    # the same through the command line, in a copy of a real run directory
+    run = tmp_path / "run"
+    (run / "checkpoints").mkdir(parents=True)
+    (run / "config.json").write_text((reference_run / "config.json").read_text())
+    (run / "checkpoints" / "last.pt").write_bytes(path.read_bytes())
+    code, _, err = run_cli(capsys, "evaluate", str(run), "--episodes", "1")
+    assert code == 2 and "holds pickled objects" in err and err.count("\n") == 1
+    assert not marker.exists()
+
+
+def _copy_run(src: Path, dst: Path) -> Path:
+    (dst / "checkpoints").mkdir(parents=True)
+    (dst / "config.json").write_text((src / "config.json").read_text())
+    (dst / "checkpoints" / "last.pt").write_bytes((src / "checkpoints" / "last.pt").read_bytes())
+    return dst
+
+
+@pytest.mark.parametrize(
+    ("damage", "message"),
+    [
+        ("truncate", "is truncated or corrupt"),
+        ("garbage", "is truncated or corrupt"),
+        ("empty", "is truncated or corrupt"),
+        ("missing", "does not exist"),
+        ("version", "incompatible with"),
+        ("config", "different config"),
+        ("not-json", "is not valid JSON"),
+        ("foreign", "is not an ehcama-checkpoint-1 file"),
+    ],
+)
+def test_damaged_run_directories_give_one_line_errors(tmp_path, capsys, reference_run, damage, message):
+    run = _copy_run(reference_run, tmp_path / "run")
+    ckpt = run / "checkpoints" / "last.pt"
+    data = ckpt.read_bytes()
+    config = json.loads((run / "config.json").read_text())
+    if damage == "truncate":
+        ckpt.write_bytes(data[: len(data) // 2])
+    elif damage == "garbage":
+        ckpt.write_bytes(b"\x00\x01not a checkpoint" * 100)
+    elif damage == "empty":
+        ckpt.write_bytes(b"")
+    elif damage == "missing":
+        ckpt.unlink()
+    elif damage == "version":
+        config["version"] = "99.0.0"
+        (run / "config.json").write_text(json.dumps(config))
+    elif damage == "config":
+        config["config"]["lr"] = 0.5
+        (run / "config.json").write_text(json.dumps(config))
+    elif damage == "not-json":
+        (run / "config.json").write_text("{ half")
+    elif damage == "foreign":
+        torch.save({"weights": torch.zeros(3)}, ckpt)
+    for args in (["evaluate", str(run), "--episodes", "1"], ["train", "--resume", str(run)]):
+        code, out, err = run_cli(capsys, *args)
+        if damage == "missing" and args[0] == "train":
+            continue  # resuming a run killed before its first checkpoint starts it over
+        assert code == 2, (args, err)
+        assert err.startswith("ehcama: error: ") and err.count("\n") == 1 and message in err, err
+        assert "Traceback" not in out + err
+
+
+# ---------------------------------------------------------------------------- faults
+def test_a_non_finite_loss_stops_cleanly_with_the_last_good_checkpoint(tmp_path, monkeypatch):
+    cfg = replace(preset("smoke"), device="cpu", episodes=16, checkpoint_every=4, final_eval_episodes=2)
+    trainer = Trainer(cfg, tmp_path / "run", progress=False)
+    real_losses = trainer.learner.losses
+    calls = []
+
+    def poisoned(batch, generator):
+        losses, stats = real_losses(batch, generator)
+        calls.append(1)
+        if len(calls) > 15:
+            losses["critic"] = losses["critic"] * float("nan")
+        return losses, stats
+
+    monkeypatch.setattr(trainer.learner, "losses", poisoned)
+    with pytest.raises(NonFiniteError, match="loss 'critic' became nan"):
+        trainer.train()
+    payload = load_checkpoint(tmp_path / "run" / "checkpoints" / "last.pt")
+    assert 4 <= payload["counters"]["episodes"] < 16
+    for tensor in payload["learner"].values():
+        assert torch.isfinite(tensor).all()
+
+
+def test_non_finite_parameters_are_never_checkpointed(tmp_path):
+    cfg = replace(preset("smoke"), device="cpu", episodes=8, final_eval_episodes=2)
+    trainer = Trainer(cfg, tmp_path / "run", progress=False)
+    trainer._prepare_dir(resume=False)
+    trainer.start_collection()
+    with torch.no_grad():
+        next(trainer.learner.actor.parameters()).fill_(float("inf"))
+    with pytest.raises(NonFiniteError, match="parameter 'actor.*is not finite"):
+        trainer.checkpoint()
+    assert not (tmp_path / "run" / "checkpoints" / "last.pt").exists()
+
+
+def test_a_full_disk_is_reported_before_training(tmp_path, capsys, monkeypatch):
+    import shutil
+
+    real = shutil.disk_usage
+    monkeypatch.setattr(shutil, "disk_usage", lambda p: real(p)._replace(free=1024))
+    code, _, err = run_cli(capsys, "train", "--preset", "smoke", "--out", str(tmp_path / "run"), "--device", "cpu")
+    assert code == 2 and "not enough free space" in err and err.count("\n") == 1
+
+
+def test_a_failing_checkpoint_write_keeps_the_last_good_one(tmp_path, capsys, monkeypatch):
+    import errno
+
+    import ehcama.io
+
+    real_save = torch.save
+    calls = []
+
+    def flaky_save(obj, f, *args, **kwargs):
+        calls.append(1)
+        if len(calls) >= 2:
+            raise OSError(errno.ENOSPC, "No space left on device")
+        return real_save(obj, f, *args, **kwargs)
+
+    monkeypatch.setattr(ehcama.io.torch, "save", flaky_save)
+    run = tmp_path / "run"
+    code, _, err = run_cli(capsys, "train", "--preset", "smoke", "--episodes", "16", "--set", "checkpoint_every=4",
+                           "--device", "cpu", "--out", str(run), "--no-progress")  # fmt: skip
+    assert code == 2 and "No space left on device" in err and "--resume" in err and err.count("\n") == 1
+    monkeypatch.setattr(ehcama.io.torch, "save", real_save)
+    assert load_checkpoint(run / "checkpoints" / "last.pt")["counters"]["episodes"] == 4
+    assert not [p for p in (run / "checkpoints").iterdir() if p.name != "last.pt"]  # no temp file left
+
+
+def test_an_unwritable_output_directory_is_reported(tmp_path, capsys):
+    blocker = tmp_path / "a-file"
+    blocker.write_text("not a directory")
+    code, _, err = run_cli(capsys, "train", "--preset", "smoke", "--out", str(blocker / "run"), "--device", "cpu")
+    assert code == 2 and "cannot write the run directory" in err
+
+
+# ---------------------------------------------------------------------------- bad input
+BAD_CLI = [
+    (["train", "--uavs", "0"], "--uavs must be an integer >= 1, got 0"),
+    (["train", "--uavs", "x"], "'x' is not a valid integer"),
+    (["train", "--seed", "-1"], "--seed must be an integer >= 0"),
+    (["train", "--episodes", "0"], "--episodes must be an integer >= 1"),
+    (["train", "--preset", "fast"], "--preset must be one of paper, quick, smoke"),
+    (["train", "--method", "ppo"], "method must be one of"),
+    (["train", "--device", "gpu0"], "device must be 'auto', 'cpu', 'cuda' or 'cuda:K'"),
+    (["train", "--set", "=3"], "--set expects KEY=VALUE"),
+    (["train", "--set", "lr=0"], "TrainConfig.lr must be a finite number > 0"),
+    (["train", "--set", "lr=fast"], "TrainConfig.lr must be a finite number > 0"),
+    (["train", "--set", "gamma=1.5"], "TrainConfig.gamma must be <= 1"),
+    (["train", "--set", "tau=-0.1"], "TrainConfig.tau must be a finite number > 0"),
+    (["train", "--set", "batch_size=0"], "TrainConfig.batch_size must be an integer >= 1"),
+    (["train", "--set", "hidden=30", "--set", "heads=4"], "hidden (30) must be divisible by heads (4)"),
+    (["train", "--set", "hidden_dtype=int8"], "TrainConfig.hidden_dtype must be one of"),
+    (["train", "--set", "buffer_capacity=10"], "must hold at least one episode per environment"),
+    (["train", "--set", "adaptive_alpha=yes"], "TrainConfig.adaptive_alpha must be true or false"),
+    (["train", "--set", "alpha=-1"], "TrainConfig.alpha must be a finite number >= 0"),
+    (["train", "--set", "num_envs=0"], "TrainConfig.num_envs must be an integer >= 1"),
+    (["train", "--set", "learning_rate=1e-3"], "unknown TrainConfig field(s) learning_rate; accepted:"),
+    (["train", "--set", "env.boundary=wrap"], "ReconConfig.boundary must be one of 'clip', 'free'"),
+    (["train", "--set", "env.area=0"], "ReconConfig.area must be a finite number > 0"),
+    (["train", "--set", "env.num_pois=-5"], "ReconConfig.num_pois must be an integer >= 1"),
+    (["train", "--set", "env.share_scope=all"], "ReconConfig.share_scope must be one of 'group', 'neighbours'"),
+    (["train", "--set", "env.speed=3"], "unknown ReconConfig field(s) speed"),
+    (["train", "--resume", "nowhere"], "is not a run directory (no config.json)"),
+    (["train", "--resume", "nowhere", "--uavs", "5"], "--resume continues a run with its own config; drop --uavs"),
+    (["evaluate", "--policy", "hover", "--seed", "-2"], "--seed must be an integer >= 0"),
+    (["evaluate", "--policy", "hover", "--pois", "0"], "--pois must be an integer >= 1"),
+    (["evaluate", "--policy", "greedy"], "--policy must be one of random, hover, heuristic"),
+    (["render", "--policy", "hover", "--fps", "0"], "--fps must be an integer >= 1"),
+    (["render", "--policy", "hover", "--uavs", "0"], "--uavs must be an integer >= 1"),
+    (["render", "--policy", "hover", "--out", "frames.png"], "--out must end in .gif"),
+]
+
+
+@pytest.mark.parametrize(("args", "message"), BAD_CLI, ids=[" ".join(a) for a, _ in BAD_CLI])
+def test_bad_command_line_input(tmp_path, capsys, monkeypatch, args, message):
+    monkeypatch.chdir(tmp_path)
+    code, out, err = run_cli(capsys, *args)
+    assert code == 2, err
+    assert err.startswith("ehcama: error: ") and err.count("\n") == 1, err
+    assert message in err, err
+    assert not (tmp_path / "runs").exists(), "a rejected command must not leave a run directory"
+
+
+BAD_CONFIG_FILES = [
+    ("{ nope", "is not valid JSON"),
+    ("[1, 2]", "must hold a JSON object of TrainConfig fields, got list"),
+    ('{"env": 3}', "'env' must be an object of ReconConfig fields"),
+    ('{"gamma": "high"}', "TrainConfig.gamma must be a finite number"),
+    ('{"env": {"comm_range": -1}}', "ReconConfig.comm_range must be a finite number > 0"),
+    ('{"optimizer": "sgd"}', "unknown TrainConfig field(s) optimizer"),
+]
+
+
+@pytest.mark.parametrize(("text", "message"), BAD_CONFIG_FILES)
+def test_bad_config_files(tmp_path, capsys, text, message):
+    path = tmp_path / "cfg.json"
+    path.write_text(text)
+    code, _, err = run_cli(capsys, "train", "--config", str(path), "--out", str(tmp_path / "run"))
+    assert code == 2 and message in err and err.count("\n") == 1, err
+    assert not (tmp_path / "run").exists()
+
+
+def test_a_good_config_file_is_applied(tmp_path, capsys):
+    path = tmp_path / "cfg.json"
+    path.write_text(json.dumps({"episodes": 4, "device": "cpu", "gif": False, "final_eval_episodes": 2,
+                                "env": {"num_pois": 30}}))  # fmt: skip
+    code, _, err = run_cli(capsys, "train", "--preset", "smoke", "--config", str(path), "--out", str(tmp_path / "run"), "--no-progress")
+    assert code == 0, err
+    saved = json.loads((tmp_path / "run" / "config.json").read_text())["config"]
+    assert saved["episodes"] == 4 and saved["env"]["num_pois"] == 30
