@@ -6,7 +6,6 @@ import json
 import subprocess
 import sys
 
-import pytest
 from PIL import Image
 
 from ehcama.cli import main
@@ -42,33 +41,6 @@ def test_heuristic_beats_random_and_hover_on_cfe(capsys):
         out = run(capsys, "evaluate", "--policy", policy, "--episodes", "16", "--json")[1]
         cfe[policy] = json.loads(out)["cfe"]
     assert cfe["heuristic"] > 1.5 * max(cfe["random"], cfe["hover"]), cfe
-
-
-@pytest.mark.parametrize(
-    ("args", "message"),
-    [
-        (["evaluate", "--policy", "hover", "--uavs", "-3"], "--uavs must be an integer >= 1, got -3"),
-        (["evaluate", "--policy", "hover", "--episodes", "0"], "--episodes must be an integer >= 1"),
-        (["evaluate", "--policy", "fly"], "--policy must be one of random, hover, heuristic"),
-        (["evaluate"], "give a run directory or --policy"),
-        (["evaluate", "--uavs", "many", "--policy", "hover"], "'many' is not a valid integer"),
-        (["evaluate", "no-such-run"], "is not a run directory"),
-        (["render", "--policy", "hover", "--out", "x.mp4"], "--out must end in .gif"),
-        (["render", "--policy", "hover", "--out", "no/such/dir/x.gif"], "does not exist"),
-        (["train", "--method", "dqn"], "method must be one of"),
-        (["train", "--preset", "huge"], "--preset must be one of paper, quick, smoke"),
-        (["train", "--set", "lr"], "--set expects KEY=VALUE"),
-        (["train", "--set", "gamma=2"], "TrainConfig.gamma must be <= 1"),
-        (["train", "--set", "colour=red"], "unknown TrainConfig field"),
-        (["train", "--device", "tpu"], "device must be"),
-    ],
-)
-def test_bad_input_is_one_line_and_exit_code_2(capsys, tmp_path, monkeypatch, args, message):
-    monkeypatch.chdir(tmp_path)
-    code, out, err = run(capsys, *args)
-    assert code == 2
-    assert err.count("\n") == 1 and err.startswith("ehcama: error: ") and message in err, err
-    assert "Traceback" not in out + err
 
 
 def test_render_writes_gif_and_png(capsys, tmp_path):

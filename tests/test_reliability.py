@@ -305,12 +305,17 @@ BAD_CLI = [
     (["train", "--set", "env.speed=3"], "unknown ReconConfig field(s) speed"),
     (["train", "--resume", "nowhere"], "is not a run directory (no config.json)"),
     (["train", "--resume", "nowhere", "--uavs", "5"], "--resume continues a run with its own config; drop --uavs"),
+    (["evaluate", "--policy", "hover", "--uavs", "-3"], "--uavs must be an integer >= 1, got -3"),
+    (["evaluate", "--policy", "hover", "--episodes", "0"], "--episodes must be an integer >= 1"),
+    (["evaluate"], "give a run directory or --policy"),
+    (["evaluate", "no-such-run"], "is not a run directory"),
     (["evaluate", "--policy", "hover", "--seed", "-2"], "--seed must be an integer >= 0"),
     (["evaluate", "--policy", "hover", "--pois", "0"], "--pois must be an integer >= 1"),
     (["evaluate", "--policy", "greedy"], "--policy must be one of random, hover, heuristic"),
     (["render", "--policy", "hover", "--fps", "0"], "--fps must be an integer >= 1"),
     (["render", "--policy", "hover", "--uavs", "0"], "--uavs must be an integer >= 1"),
     (["render", "--policy", "hover", "--out", "frames.png"], "--out must end in .gif"),
+    (["render", "--policy", "hover", "--out", "no/such/dir/x.gif"], "does not exist"),
 ]
 
 
