@@ -10,6 +10,14 @@ A run directory holds::
     checkpoints/       last.pt (written atomically, state dicts only)
     eval.json, eval.md final evaluation next to the reference policies
     learning_curve.png, swarm.gif, swarm.png
+
+Off-policy learners store every timeslot in the replay and pay ``updates_per_timeslot`` updates
+per collected timeslot after ``warmup_timeslots``. On-policy learners (``learner.off_policy`` is
+False: Variant B) get no replay: the timeslots go to a :class:`~ehcama.rollout.Rollout`, and every
+``rollout_length`` timeslots one update is made from it and the rollout is cleared (the replay's
+``buffer_capacity``, ``batch_size``, ``warmup_timeslots`` and ``updates_per_timeslot`` do not
+apply). Both paths go through :meth:`Trainer.update`. A checkpoint carries an unfinished
+rollout, so a run resumes exactly whether or not the horizon is a multiple of ``rollout_length``.
 """
 
 from __future__ import annotations
@@ -31,13 +39,14 @@ from tqdm.auto import tqdm
 from ehcama import __version__
 from ehcama.agent import AgentController
 from ehcama.algos import Learner, build_learner, get_method
-from ehcama.buffer import GraphReplayBuffer
+from ehcama.buffer import GraphReplayBuffer, ReplayBatch
 from ehcama.config import TrainConfig
 from ehcama.envs.policies import make_policy
 from ehcama.envs.recon import ReconEnv, resolve_device
 from ehcama.errors import NonFiniteError
 from ehcama.evaluation import METRICS, run_episodes
 from ehcama.io import atomic_write_json, atomic_write_text, load_checkpoint, save_checkpoint
+from ehcama.rollout import Rollout, RolloutBatch
 from ehcama.stats import summarize
 
 log = logging.getLogger("ehcama.train")
@@ -103,18 +112,23 @@ class Trainer:
         self.learner: Learner = build_learner(cfg).to(self.device)
         self.groups = self.learner.param_groups()
         self.optimizers = {name: torch.optim.Adam(params, lr=cfg.lr) for name, params in self.groups.items()}
-        self.buffer = GraphReplayBuffer(
-            capacity=cfg.buffer_capacity,
-            num_envs=cfg.num_envs,
-            num_uavs=cfg.env.num_uavs,
-            num_pois=cfg.env.num_pois,
-            horizon=cfg.env.horizon,
-            hidden_sizes=self.learner.hidden_sizes,
-            graphs=self.spec.obs_mode == "graph",
-            flat_dim=cfg.env.flat_dim if self.spec.obs_mode == "flat" else None,
-            hidden_dtype=getattr(torch, cfg.hidden_dtype),
-            device=self.device,
-        )
+        self.buffer: GraphReplayBuffer | None = None
+        self.rollout: Rollout | None = None
+        if not self.learner.off_policy:
+            self.rollout = Rollout(cfg.rollout_length)
+        else:
+            self.buffer = GraphReplayBuffer(
+                capacity=cfg.buffer_capacity,
+                num_envs=cfg.num_envs,
+                num_uavs=cfg.env.num_uavs,
+                num_pois=cfg.env.num_pois,
+                horizon=cfg.env.horizon,
+                hidden_sizes=self.learner.hidden_sizes,
+                graphs=self.spec.obs_mode == "graph",
+                flat_dim=cfg.env.flat_dim if self.spec.obs_mode == "flat" else None,
+                hidden_dtype=getattr(torch, cfg.hidden_dtype),
+                device=self.device,
+            )
         self.act_gen = torch.Generator(device=self.device).manual_seed(cfg.seed + 1)
         self.sample_gen = torch.Generator(device=self.device).manual_seed(cfg.seed + 2)
         self.episodes = 0
@@ -129,8 +143,13 @@ class Trainer:
         self._start = time.perf_counter()
 
     # ------------------------------------------------------------------ one update
-    def update(self) -> None:
-        batch = self.buffer.sample(self.cfg.batch_size, generator=self.sample_gen)
+    def update(self, batch: ReplayBatch | RolloutBatch | None = None) -> None:
+        """One gradient step on every parameter group from ``batch`` (default: a minibatch
+        sampled from the replay): named losses, one backward, per-group clipping and steps."""
+        if batch is None:
+            if self.buffer is None:
+                raise RuntimeError(f"{self.cfg.method} learns on-policy: update() needs its rollout")
+            batch = self.buffer.sample(self.cfg.batch_size, generator=self.sample_gen)
         losses, stats = self.learner.losses(batch, generator=self.act_gen)
         for name, loss in losses.items():
             if not torch.isfinite(loss):
@@ -148,26 +167,41 @@ class Trainer:
 
     # ------------------------------------------------------------------ collection
     def start_collection(self) -> None:
-        """Reset the collection envs and hidden states and open the replay's episodes."""
+        """Reset the collection envs and hidden states and open the replay's episodes (or an
+        empty rollout)."""
         obs = self.env.reset()
         self._obs = obs
         self._hidden = self.learner.initial_hidden(self.cfg.num_envs, self.cfg.env.num_uavs, self.device)
-        self.buffer.start(obs, self._hidden)
+        if self.buffer is not None:
+            self.buffer.start(obs, self._hidden)
+        else:
+            assert self.rollout is not None
+            self.rollout.clear()
 
     def step(self) -> tuple[torch.Tensor, dict[str, Any]]:
         """One timeslot of every collection env, stored, then the updates it pays for.
 
         Hidden states are zeroed for envs whose episode just ended (the auto-reset), and the
-        post-step state of those envs is stored as the ``h'`` of their last timeslot.
+        post-step state of those envs is stored as the ``h'`` of their last timeslot (and, in a
+        rollout, their final observation as its ``s'``).
         """
         cfg = self.cfg
-        action, new_hidden = self.learner.collect(self._obs, self._hidden, self.act_gen)
+        obs, hidden = self._obs, self._hidden
+        action, new_hidden = self.learner.collect(obs, hidden, self.act_gen)
         self._obs, reward, done, info = self.env.step(action)
         ended = bool(done.any())
         fresh = done.view(-1, 1, 1)
         self._hidden = {k: torch.where(fresh, torch.zeros_like(v), v) for k, v in new_hidden.items()} if ended else new_hidden
-        self.buffer.add(action, reward, self._obs, self._hidden, done, info.get("final_obs"), new_hidden if ended else None)
         self.timeslots += cfg.num_envs
+        if self.buffer is None:
+            assert self.rollout is not None
+            next_obs = info["final_obs"].where(done, self._obs) if ended else self._obs
+            self.rollout.add(obs, hidden, action, reward, done, next_obs, new_hidden)
+            if self.rollout.full:
+                self.update(self.rollout.batch())
+                self.rollout.clear()
+            return done, info
+        self.buffer.add(action, reward, self._obs, self._hidden, done, info.get("final_obs"), new_hidden if ended else None)
         if self.timeslots >= cfg.warmup_timeslots and len(self.buffer) >= cfg.batch_size:
             self.update_debt += cfg.updates_per_timeslot * cfg.num_envs
             while self.update_debt >= 1.0:
@@ -205,7 +239,8 @@ class Trainer:
             "rng": {"act": self.act_gen.get_state(), "sample": self.sample_gen.get_state(), "torch": torch.get_rng_state()},
             "env": self.env.state_dict(),
             "hidden": {k: v.clone() for k, v in self._hidden.items()},
-            "buffer": self.buffer.state_dict() if self.cfg.checkpoint_replay else None,
+            "buffer": self.buffer.state_dict() if self.buffer is not None and self.cfg.checkpoint_replay else None,
+            "rollout": self.rollout.state_dict() if self.rollout is not None else None,
         }
 
     def load_state_dict(self, payload: dict[str, Any]) -> None:
@@ -227,10 +262,14 @@ class Trainer:
             self.env.load_state_dict(payload["env"])
             self._obs = self.env.observation
             self._hidden = {k: v.to(self.device) for k, v in payload["hidden"].items()}
-            if payload["buffer"] is not None:
+            if self.rollout is not None:
+                self.rollout.load_state_dict(payload["rollout"], device=self.device)
+            elif payload["buffer"] is not None:
+                assert self.buffer is not None
                 self.buffer.load_state_dict(payload["buffer"])
             else:  # the replay was left out of the checkpoint: refill it (warm-up again)
                 log.warning("checkpoint holds no replay: continuing with an empty replay (not an exact resume)")
+                assert self.buffer is not None
                 self.buffer.start(self._obs, self._hidden)
                 self.update_debt = 0.0
         except (KeyError, TypeError, RuntimeError) as exc:
@@ -287,8 +326,8 @@ class Trainer:
 
     def _checkpoint_bytes(self) -> int:
         params = sum(p.numel() * p.element_size() for p in self.learner.parameters())
-        replay = self.buffer.nbytes() if self.cfg.checkpoint_replay else 0
-        return 4 * params + replay  # networks, targets and two Adam moments, plus the replay
+        replay = self.buffer.nbytes() if self.buffer is not None and self.cfg.checkpoint_replay else 0
+        return 4 * params + replay  # networks, targets and two Adam moments, plus the replay (a rollout is small)
 
     def _truncate_logs(self) -> None:
         """Drop the log rows a killed process wrote after its last checkpoint."""

@@ -13,6 +13,7 @@ from test_maxent import collected_trainer
 
 from ehcama.agent import load_learner
 from ehcama.algos import METHODS, build_learner
+from ehcama.algos.a2c import ValueNetwork
 from ehcama.cli import main
 from ehcama.config import preset
 from ehcama.envs import ReconEnv
@@ -24,6 +25,8 @@ DETERMINISTIC = sorted(m for m, s in METHODS.items() if s.policy == "determinist
 DDPG = sorted(m for m, s in METHODS.items() if s.learner == "ddpg")
 FLAT = sorted(m for m, s in METHODS.items() if s.encoder == "flat")
 HGAT = sorted(m for m, s in METHODS.items() if s.encoder == "hgat")
+# critics with an action input Q(o, a, h); the a2c learner's critic is a state value V(o, h)
+Q_CRITICS = sorted(m for m, s in METHODS.items() if s.learner != "a2c")
 
 # Table 1 of SPEC section 3, written out (policy, E, H, S, R, C)
 TABLE_1 = {
@@ -54,6 +57,8 @@ def actor_output(learner, obs, hidden):
 
 
 def critic_output(learner, obs, action, hidden):
+    if isinstance(learner.critics[0], ValueNetwork):  # V(o, h): no action input
+        return torch.stack([c(obs, hidden[f"critic{i + 1}"])[0] for i, c in enumerate(learner.critics)])
     return torch.stack([c(obs, action, hidden[f"critic{i + 1}"], learner.critic_extra(action))[0]
                         for i, c in enumerate(learner.critics)])  # fmt: skip
 
@@ -80,13 +85,17 @@ def test_smoke_train_checkpoint_round_trip_and_finite_evaluation(tmp_path, metho
 
 @pytest.mark.parametrize("method", ALL)
 def test_each_loss_reaches_only_its_own_parameter_group(tmp_path, method):
-    trainer = collected_trainer(tmp_path, method=method, steps=5)
+    # a rollout longer than the collection: an on-policy learner makes no update in between
+    trainer = collected_trainer(tmp_path, method=method, steps=5, rollout_length=6)
     learner = trainer.learner
     groups = learner.param_groups()
     owned = [id(p) for ps in groups.values() for p in ps]
     assert len(owned) == len(set(owned)), "parameter groups overlap"
     assert set(owned) == {id(p) for p in learner.parameters() if p.requires_grad}, "a trainable parameter has no group"
-    batch = trainer.buffer.sample(8, generator=torch.Generator().manual_seed(0))
+    if learner.off_policy:
+        batch = trainer.buffer.sample(8, generator=torch.Generator().manual_seed(0))
+    else:
+        batch = trainer.rollout.batch()
     losses, _ = learner.losses(batch, generator=torch.Generator().manual_seed(1))
     assert set(losses) == set(groups)
     for name in groups:
@@ -97,7 +106,8 @@ def test_each_loss_reaches_only_its_own_parameter_group(tmp_path, method):
         strays = [n for n, p in learner.named_parameters() if id(p) not in own and p.grad is not None and p.grad.abs().any()]
         assert not strays, f"loss {name} reached {strays[:3]}"
         assert any(p.grad is not None and p.grad.abs().sum() > 0 for p in groups[name]), f"loss {name} reaches nothing"
-    assert not any(p.requires_grad for p in [*learner.target_actor.parameters(), *learner.target_critics.parameters()])
+    if learner.off_policy:  # on-policy learners have no target networks
+        assert not any(p.requires_grad for p in [*learner.target_actor.parameters(), *learner.target_critics.parameters()])
 
 
 @pytest.mark.parametrize("method", ALL)
@@ -109,7 +119,7 @@ def test_recurrent_state_exactly_when_the_spec_has_recurrence(method):
     assert all((s > 0) == spec.recurrent for s in sizes.values()), sizes
 
 
-@pytest.mark.parametrize("method", ALL)
+@pytest.mark.parametrize("method", Q_CRITICS)
 def test_critic_sees_an_observed_neighbours_action_exactly_when_the_spec_says(method):
     spec = METHODS[method]
     _, learner, obs, hidden = learner_and_obs(method, num_envs=1)
@@ -125,9 +135,13 @@ def test_critic_sees_an_observed_neighbours_action_exactly_when_the_spec_says(me
     stranger[0, 2] = torch.tensor([1.0, -1.0])
     q_neighbour = critic_output(learner, obs, neighbour, hidden)
     q_stranger = critic_output(learner, obs, stranger, hidden)
-    torch.testing.assert_close(q_stranger[:, 0, 0], q[:, 0, 0])
+    centralised = learner.centralised_critic  # MADDPG: Q_i reads every UAV's action, observed or not
+    if centralised:
+        assert not torch.allclose(q_stranger[:, 0, 0], q[:, 0, 0], rtol=0, atol=1e-7)
+    else:
+        torch.testing.assert_close(q_stranger[:, 0, 0], q[:, 0, 0])
     changed = not torch.allclose(q_neighbour[:, 0, 0], q[:, 0, 0], rtol=0, atol=1e-7)
-    assert changed == spec.critic_sees_actions
+    assert changed == (spec.critic_sees_actions or centralised)
     assert not torch.allclose(q_neighbour[:, 0, 1], q[:, 0, 1])  # positive control: its own action
 
 

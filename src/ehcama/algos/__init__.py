@@ -4,20 +4,24 @@ from __future__ import annotations
 
 from collections.abc import Callable
 
+from ehcama.algos.a2c import AdvantageActorCritic
 from ehcama.algos.base import Learner
 from ehcama.algos.ddpg import DeterministicLearner
+from ehcama.algos.maddpg import MADDPGLearner
 from ehcama.algos.maxent import MaxEntropyLearner
 from ehcama.algos.registry import METHODS, MethodSpec, get_method, register
 from ehcama.config import TrainConfig
 
 __all__ = [
-    "LEARNERS", "METHODS", "DeterministicLearner", "Learner", "MaxEntropyLearner", "MethodSpec",
+    "LEARNERS", "METHODS", "AdvantageActorCritic", "DeterministicLearner", "Learner", "MaxEntropyLearner", "MethodSpec",
     "build_learner", "get_method", "register",
 ]  # fmt: skip
 
 LEARNERS: dict[str, Callable[[MethodSpec, TrainConfig, int | None], Learner]] = {
     "maxent": MaxEntropyLearner,
     "ddpg": DeterministicLearner,
+    "a2c": AdvantageActorCritic,
+    "maddpg": MADDPGLearner,
 }
 """The learner class of each ``MethodSpec.learner``."""
 

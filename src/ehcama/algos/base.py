@@ -54,31 +54,43 @@ def soft_update(target: nn.Module, source: nn.Module, tau: float) -> None:
 
 
 class Learner(nn.Module):
-    """Base of the off-policy learners.
+    """Base of the learners.
 
-    Builds the actor, ``num_critics`` critics and their target copies from the spec, and the
-    critic-side pieces every learner shares (:meth:`critic_loss`, :meth:`policy_q`,
-    :meth:`target_q`); subclasses write the target and the actor loss in :meth:`losses`.
+    Builds the actor and ``num_critics`` critics from the spec (:meth:`build_critics`), their
+    target copies when the learner is off-policy, and the critic-side pieces the off-policy
+    learners share (:meth:`critic_loss`, :meth:`policy_q`, :meth:`target_q`); subclasses write
+    the target and the actor loss in :meth:`losses`.
     """
 
-    #: whether the learner trains from the replay buffer (False: on-policy rollouts)
+    #: whether the learner trains from the replay buffer (False: on-policy rollouts, no targets)
     off_policy: bool = True
+    #: whether each UAV's critic reads all UAVs' observations and actions (MADDPG; needs a spec
+    #: without parameter sharing)
+    centralised_critic: bool = False
 
     def __init__(self, spec: MethodSpec, cfg: TrainConfig, flat_dim: int | None, num_critics: int) -> None:
         super().__init__()
         self.spec = spec
         self.cfg = cfg
+        #: None: networks shared by all UAVs (any N); else one network per UAV, for exactly N
+        self.num_agents: int | None = None if spec.sharing else cfg.env.num_uavs
         kind = "graph" if spec.encoder == "hgat" else "flat"
         net = dict(kind=kind, hidden=cfg.hidden, heads=cfg.heads, communication=spec.communication,
                    recurrent=spec.recurrent, flat_dim=flat_dim, relative=cfg.relative_positions,
                    relative_scale=cfg.env.area / cfg.env.obs_range)  # fmt: skip
-        self.actor: Actor = build_actor(policy=spec.policy, act_dim=ACT_DIM, **net)  # type: ignore[arg-type]
-        extra = ACT_DIM if spec.critic_sees_actions else 0
-        self.critics = nn.ModuleList(
-            [build_critic(uav_extra_dim=extra, act_dim=ACT_DIM, **net) for _ in range(num_critics)]  # type: ignore[arg-type]
+        self.actor: Actor = build_actor(policy=spec.policy, act_dim=ACT_DIM, num_agents=self.num_agents, **net)  # type: ignore[arg-type]
+        self.critics = self.build_critics(net, num_critics)
+        if self.off_policy:
+            self.target_actor = copy.deepcopy(self.actor).requires_grad_(False)
+            self.target_critics = copy.deepcopy(self.critics).requires_grad_(False)
+
+    def build_critics(self, net: dict[str, Any], num_critics: int) -> nn.ModuleList:
+        """``num_critics`` action-value critics (with separate parameters) on ``net``'s parts."""
+        extra = ACT_DIM if self.spec.critic_sees_actions else 0
+        return nn.ModuleList(
+            [build_critic(uav_extra_dim=extra, act_dim=ACT_DIM, num_agents=self.num_agents,  # type: ignore[arg-type]
+                          centralised=self.centralised_critic, **net) for _ in range(num_critics)]  # fmt: skip
         )
-        self.target_actor = copy.deepcopy(self.actor).requires_grad_(False)
-        self.target_critics = copy.deepcopy(self.critics).requires_grad_(False)
 
     # ------------------------------------------------------------------ hidden states
     @property

@@ -124,3 +124,14 @@ register(MethodSpec(
     summary="HAMA: HGAT actor and critic over the observation graph only (no GRU, no communication); "
             "the critic also sees the observed UAVs' actions",
 ))  # fmt: skip
+register(MethodSpec(
+    name="variant-b", encoder="hgat", recurrent=True, communication=True, policy="gaussian", learner="a2c",
+    summary="EHCAMA's backbone and squashed-Gaussian actor trained on-policy: advantage actor-critic "
+            "with GAE and a state-value critic, no replay, no target networks, no entropy term",
+))  # fmt: skip
+register(MethodSpec(
+    name="maddpg", encoder="flat", recurrent=False, communication=False, policy="deterministic", learner="maddpg",
+    sharing=False,
+    summary="MADDPG: one MLP actor and one centralised critic per UAV (no sharing: fixed N), the critic on all "
+            "UAVs' flat observations and actions",
+))  # fmt: skip

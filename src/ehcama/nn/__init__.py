@@ -14,6 +14,7 @@ from ehcama.nn.heads import (
 )
 from ehcama.nn.hgat import FlatEncoder, GraphEncoder, HGATLayer
 from ehcama.nn.networks import Actor, ActorOut, Critic, build_actor, build_critic
+from ehcama.nn.per_agent import PerAgentLinear
 
 __all__ = [
     "ACTION_CLAMP",
@@ -24,6 +25,7 @@ __all__ = [
     "FlatEncoder",
     "GraphEncoder",
     "HGATLayer",
+    "PerAgentLinear",
     "QHead",
     "RecurrentCore",
     "SquashedGaussianHead",

@@ -1,10 +1,12 @@
-"""The recurrent core between encoder and heads: a GRU cell shared by all agents, or an MLP."""
+"""The recurrent core between encoder and heads: a GRU cell shared by all agents, or an MLP layer."""
 
 from __future__ import annotations
 
 import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
+
+from ehcama.nn.per_agent import linear
 
 
 class RecurrentCore(nn.Module):
@@ -14,18 +16,21 @@ class RecurrentCore(nn.Module):
         in_dim: Size of the input features.
         hidden: Width of the GRU (or of the Linear layer).
         recurrent: False replaces the GRU by Linear + ReLU; the hidden state then has size 0.
+        num_agents: None: shared by all agents. An int N: one Linear per agent (memoryless only).
 
     Attributes:
         hidden_size: Size of the hidden state (``hidden``, or 0 when not recurrent).
         out_dim: Size of the output features (``hidden``).
     """
 
-    def __init__(self, in_dim: int, hidden: int, recurrent: bool = True) -> None:
+    def __init__(self, in_dim: int, hidden: int, recurrent: bool = True, num_agents: int | None = None) -> None:
         super().__init__()
+        if recurrent and num_agents is not None:
+            raise ValueError("RecurrentCore: per-agent weights (num_agents) are implemented for the memoryless core only")
         self.in_dim = in_dim
         self.recurrent = recurrent
         self.cell: nn.GRUCell | None = nn.GRUCell(in_dim, hidden) if recurrent else None
-        self.linear: nn.Linear | None = None if recurrent else nn.Linear(in_dim, hidden)
+        self.linear: nn.Module | None = None if recurrent else linear(in_dim, hidden, num_agents)
         self.hidden_size = hidden if recurrent else 0
         self.out_dim = hidden
 

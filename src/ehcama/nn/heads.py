@@ -9,6 +9,8 @@ import torch.nn.functional as F
 from torch import Tensor, nn
 from torch.distributions import Normal, TanhTransform, TransformedDistribution
 
+from ehcama.nn.per_agent import linear
+
 _LOG_SQRT_2PI = 0.5 * math.log(2.0 * math.pi)
 _LOG_2 = math.log(2.0)
 ACTION_CLAMP = 1e-6
@@ -99,10 +101,16 @@ class SquashedGaussianHead(nn.Module):
         act_dim: Action dimension A.
         log_std_min: Lower bound of ``log sigma``.
         log_std_max: Upper bound of ``log sigma``.
+        num_agents: None: shared by all agents; an int N: one pair of layers per agent.
     """
 
     def __init__(
-        self, in_dim: int, act_dim: int = 2, log_std_min: float = -5.0, log_std_max: float = 2.0
+        self,
+        in_dim: int,
+        act_dim: int = 2,
+        log_std_min: float = -5.0,
+        log_std_max: float = 2.0,
+        num_agents: int | None = None,
     ) -> None:
         super().__init__()
         if not log_std_min < log_std_max:
@@ -112,8 +120,8 @@ class SquashedGaussianHead(nn.Module):
         self.act_dim = act_dim
         self.log_std_min = log_std_min
         self.log_std_max = log_std_max
-        self.mu = nn.Linear(in_dim, act_dim)
-        self.log_std = nn.Linear(in_dim, act_dim)
+        self.mu = linear(in_dim, act_dim, num_agents)
+        self.log_std = linear(in_dim, act_dim, num_agents)
 
     def forward(self, x: Tensor) -> tuple[Tensor, Tensor]:
         """``x (..., in_dim) -> (mu (..., A), log_std (..., A))``, log_std in [min, max]."""
@@ -148,12 +156,13 @@ class DeterministicHead(nn.Module):
     Args:
         in_dim: Input feature size.
         act_dim: Action dimension A.
+        num_agents: None: shared by all agents; an int N: one layer per agent.
     """
 
-    def __init__(self, in_dim: int, act_dim: int = 2) -> None:
+    def __init__(self, in_dim: int, act_dim: int = 2, num_agents: int | None = None) -> None:
         super().__init__()
         self.act_dim = act_dim
-        self.linear = nn.Linear(in_dim, act_dim)
+        self.linear = linear(in_dim, act_dim, num_agents)
 
     def forward(self, x: Tensor) -> Tensor:
         """``x (..., in_dim) -> action (..., A)`` in [-1, 1]."""
@@ -178,11 +187,12 @@ def gaussian_exploration(
 
 
 class QHead(nn.Module):
-    """Linear layer to a scalar value per agent: ``(B, N, in_dim) -> (B, N)``."""
+    """Linear layer to a scalar value per agent: ``(B, N, in_dim) -> (B, N)`` (``num_agents``:
+    one layer per agent)."""
 
-    def __init__(self, in_dim: int) -> None:
+    def __init__(self, in_dim: int, num_agents: int | None = None) -> None:
         super().__init__()
-        self.linear = nn.Linear(in_dim, 1)
+        self.linear = linear(in_dim, 1, num_agents)
 
     def forward(self, x: Tensor) -> Tensor:
         """``x (..., in_dim) -> q (...)``."""

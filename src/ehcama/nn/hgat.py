@@ -15,6 +15,7 @@ import torch.nn.functional as F
 from torch import Tensor, nn
 
 from ehcama.envs.obs import ReconObs
+from ehcama.nn.per_agent import linear
 
 
 @dataclass
@@ -261,20 +262,35 @@ class FlatEncoder(nn.Module):
         in_dim: Size F of ``obs.flat`` plus that of ``uav_extra`` when one is passed.
         hidden: Width of every layer.
         layers: Number of Linear + ReLU layers (>= 1).
+        num_agents: None: one MLP shared by all UAVs (any N). An int N: one MLP per UAV
+            (:class:`~ehcama.nn.per_agent.PerAgentLinear` layers), for exactly N UAVs.
+        centralised: Every UAV's MLP reads the concatenation of ALL UAVs' vectors (a MADDPG
+            critic), so the first layer has ``num_agents * in_dim`` inputs; needs ``num_agents``.
 
     Attributes:
         out_dim: ``hidden``.
     """
 
-    def __init__(self, in_dim: int, hidden: int = 256, layers: int = 2) -> None:
+    def __init__(
+        self,
+        in_dim: int,
+        hidden: int = 256,
+        layers: int = 2,
+        num_agents: int | None = None,
+        centralised: bool = False,
+    ) -> None:
         super().__init__()
         if layers < 1:
             raise ValueError(f"FlatEncoder: layers must be >= 1, got {layers}")
+        if centralised and num_agents is None:
+            raise ValueError("FlatEncoder: a centralised encoder needs num_agents (its input grows with N)")
         self.in_dim = in_dim
+        self.num_agents = num_agents
+        self.centralised = centralised
         modules: list[nn.Module] = []
-        width = in_dim
+        width = in_dim * num_agents if centralised and num_agents is not None else in_dim
         for _ in range(layers):
-            modules += [nn.Linear(width, hidden), nn.ReLU()]
+            modules += [linear(width, hidden, num_agents), nn.ReLU()]
             width = hidden
         self.mlp = nn.Sequential(*modules)
         self.out_dim = hidden
@@ -297,4 +313,7 @@ class FlatEncoder(nn.Module):
         assert x.shape[-1] == self.in_dim, (
             f"FlatEncoder: input has size {x.shape[-1]} (flat + uav_extra), built with in_dim={self.in_dim}"
         )
+        if self.centralised:
+            b, n, f = x.shape
+            x = x.reshape(b, 1, n * f).expand(b, n, n * f)  # the same joint vector for every UAV
         return self.mlp(x)

@@ -1,7 +1,9 @@
 """Actor and critic: encoder -> recurrent core -> head (composition only, no learning logic).
 
 One network serves any number of UAVs: every part is per agent or an attention over masks, and
-all agents of all environments go through each layer in one batched call.
+all agents of all environments go through each layer in one batched call. Built with
+``num_agents=N`` (methods without parameter sharing, MADDPG), the flat parts hold one set of
+weights per UAV (:class:`~ehcama.nn.per_agent.PerAgentLinear`) and serve exactly N UAVs.
 """
 
 from __future__ import annotations
@@ -21,6 +23,7 @@ from ehcama.nn.heads import (
     squashed_gaussian_log_prob,
 )
 from ehcama.nn.hgat import FlatEncoder, GraphEncoder
+from ehcama.nn.per_agent import linear
 
 Encoder = GraphEncoder | FlatEncoder
 PolicyHead = SquashedGaussianHead | DeterministicHead
@@ -55,7 +58,7 @@ def _check_core(encoder_dim: int, core: RecurrentCore, who: str) -> None:
 
 
 class Actor(nn.Module):
-    """Shared policy of all UAVs: ``encoder -> RecurrentCore -> head``.
+    """Policy of all UAVs (shared, or one per UAV from per-agent parts): ``encoder -> RecurrentCore -> head``.
 
     Args:
         encoder: :class:`GraphEncoder` or :class:`FlatEncoder`.
@@ -154,24 +157,41 @@ class Critic(nn.Module):
     The encoder's features and a separate Linear + ReLU encoding of the UAV's own action are
     concatenated into the recurrent core, followed by a linear layer to a scalar.
 
+    Centralised (MADDPG, SPEC section 3): ``Q_i(o_1..o_N, a_1..a_N)``, one critic per UAV on the
+    observations (a centralised :class:`FlatEncoder`) and actions of ALL UAVs; the action
+    encoder then reads the joint action ``(a_1, .., a_N)``.
+
     Args:
         encoder: :class:`GraphEncoder` or :class:`FlatEncoder` (built with room for ``uav_extra``
             when one is passed to :meth:`forward`).
         core: :class:`RecurrentCore` with ``in_dim == encoder.out_dim + action_hidden``.
         action_dim: Action dimension A.
         action_hidden: Width of the action encoder.
+        num_agents: None: shared by all UAVs; an int N: per-agent action encoder and Q layer.
+        centralised: The action encoder reads all N UAVs' actions; needs ``num_agents``.
     """
 
     def __init__(
-        self, encoder: Encoder, core: RecurrentCore, action_dim: int = 2, action_hidden: int = 256
+        self,
+        encoder: Encoder,
+        core: RecurrentCore,
+        action_dim: int = 2,
+        action_hidden: int = 256,
+        num_agents: int | None = None,
+        centralised: bool = False,
     ) -> None:
         super().__init__()
         _check_core(encoder.out_dim + action_hidden, core, "Critic")
+        if centralised and num_agents is None:
+            raise ValueError("Critic: a centralised critic needs num_agents (its input grows with N)")
         self.action_dim = action_dim
+        self.num_agents = num_agents
+        self.centralised = centralised
         self.encoder = encoder
-        self.action_encoder = nn.Sequential(nn.Linear(action_dim, action_hidden), nn.ReLU())
+        action_in = action_dim * num_agents if centralised and num_agents is not None else action_dim
+        self.action_encoder = nn.Sequential(linear(action_in, action_hidden, num_agents), nn.ReLU())
         self.core = core
-        self.q = QHead(core.out_dim)
+        self.q = QHead(core.out_dim, num_agents)
 
     @property
     def hidden_size(self) -> int:
@@ -191,7 +211,8 @@ class Critic(nn.Module):
 
         Args:
             obs: Observation batch (``B`` envs, ``N`` UAVs).
-            action: ``(B, N, A)`` each UAV's own action.
+            action: ``(B, N, A)`` each UAV's own action. Centralised: the joint action that every
+                critic evaluates, or ``(B, N, N, A)`` one joint action per critic (row i for Q_i).
             h: ``(B, N, hidden_size)`` hidden state.
             uav_extra: Optional ``(B, N, k)`` per-UAV features for the encoder (e.g. actions of
                 the observed UAVs, HAMA).
@@ -208,13 +229,26 @@ class Critic(nn.Module):
         evaluates several actions on one observation (the critic loss on the stored action and
         the actor loss on the policy's action) encodes the observation once.
         """
-        assert action.shape == (*features.shape[:2], self.action_dim), (
-            f"Critic: action must be ({features.shape[0]}, {features.shape[1]}, {self.action_dim}), "
-            f"got {tuple(action.shape)}"
-        )
+        b, n = features.shape[:2]
+        if self.centralised:
+            action = self._joint_action(action, b, n)
+        else:
+            assert action.shape == (b, n, self.action_dim), (
+                f"Critic: action must be ({b}, {n}, {self.action_dim}), got {tuple(action.shape)}"
+            )
         x = torch.cat([features, self.action_encoder(action)], dim=-1)
         out, h_new = self.core(x, h)
         return self.q(out), h_new
+
+    def _joint_action(self, action: Tensor, b: int, n: int) -> Tensor:
+        """``(B, N, N * A)``: row i is the joint action critic i evaluates."""
+        a = self.action_dim
+        if action.shape == (b, n, a):
+            return action.reshape(b, 1, n * a).expand(b, n, n * a)
+        assert action.shape == (b, n, n, a), (
+            f"Critic (centralised): action must be ({b}, {n}, {a}) or ({b}, {n}, {n}, {a}), got {tuple(action.shape)}"
+        )
+        return action.reshape(b, n, n * a)
 
 
 def _build_encoder(
@@ -226,7 +260,11 @@ def _build_encoder(
     uav_extra_dim: int,
     relative: bool = False,
     relative_scale: float = 1.0,
+    num_agents: int | None = None,
+    centralised: bool = False,
 ) -> Encoder:
+    if kind == "graph" and num_agents is not None:
+        raise ValueError("per-agent networks (no parameter sharing) are implemented for the flat encoder only")
     if kind == "graph":
         return GraphEncoder(
             uav_dim=4 + uav_extra_dim,
@@ -240,7 +278,7 @@ def _build_encoder(
     if kind == "flat":
         if flat_dim is None:
             raise ValueError("a flat encoder needs flat_dim (the size of obs.flat)")
-        return FlatEncoder(flat_dim + uav_extra_dim, hidden=hidden)
+        return FlatEncoder(flat_dim + uav_extra_dim, hidden=hidden, num_agents=num_agents, centralised=centralised)
     raise ValueError(f"unknown encoder kind {kind!r}; expected 'graph' or 'flat'")
 
 
@@ -255,8 +293,9 @@ def build_actor(
     act_dim: int = 2,
     relative: bool = False,
     relative_scale: float = 1.0,
+    num_agents: int | None = None,
 ) -> Actor:
-    """Build a shared actor.
+    """Build a shared actor, or one actor per UAV (``num_agents``).
 
     Args:
         kind: "graph" (HGAT encoder on the graph observation) or "flat" (MLP on ``obs.flat``).
@@ -269,17 +308,19 @@ def build_actor(
         act_dim: Action dimension.
         relative: Graph encoder on relative positions (see :class:`GraphEncoder`).
         relative_scale: Factor on relative positions.
+        num_agents: None: one network shared by all UAVs (any N). An int N: one network per UAV
+            (flat encoder, no recurrence), for exactly N UAVs.
 
     Returns:
         The :class:`Actor`.
     """
-    encoder = _build_encoder(kind, hidden, heads, communication, flat_dim, 0, relative, relative_scale)
-    core = RecurrentCore(encoder.out_dim, hidden, recurrent)
+    encoder = _build_encoder(kind, hidden, heads, communication, flat_dim, 0, relative, relative_scale, num_agents)
+    core = RecurrentCore(encoder.out_dim, hidden, recurrent, num_agents)
     head: PolicyHead
     if policy == "gaussian":
-        head = SquashedGaussianHead(core.out_dim, act_dim)
+        head = SquashedGaussianHead(core.out_dim, act_dim, num_agents=num_agents)
     elif policy == "deterministic":
-        head = DeterministicHead(core.out_dim, act_dim)
+        head = DeterministicHead(core.out_dim, act_dim, num_agents)
     else:
         raise ValueError(f"unknown policy {policy!r}; expected 'gaussian' or 'deterministic'")
     return Actor(encoder, core, head)
@@ -296,8 +337,11 @@ def build_critic(
     act_dim: int = 2,
     relative: bool = False,
     relative_scale: float = 1.0,
+    num_agents: int | None = None,
+    centralised: bool = False,
 ) -> Critic:
-    """Build a shared critic (build it twice, with separate parameters, for twin critics).
+    """Build a shared critic (build it twice, with separate parameters, for twin critics), or one
+    critic per UAV (``num_agents``), optionally centralised.
 
     Args:
         kind: "graph" or "flat".
@@ -310,10 +354,15 @@ def build_critic(
         act_dim: Action dimension.
         relative: Graph encoder on relative positions (see :class:`GraphEncoder`).
         relative_scale: Factor on relative positions.
+        num_agents: None: shared by all UAVs. An int N: one critic per UAV (flat, no recurrence).
+        centralised: Each UAV's critic reads ALL UAVs' flat observations and actions (MADDPG):
+            its input size is ``N * (flat_dim + act_dim)``; needs ``num_agents``.
 
     Returns:
         The :class:`Critic`.
     """
-    encoder = _build_encoder(kind, hidden, heads, communication, flat_dim, uav_extra_dim, relative, relative_scale)
-    core = RecurrentCore(encoder.out_dim + hidden, hidden, recurrent)
-    return Critic(encoder, core, action_dim=act_dim, action_hidden=hidden)
+    encoder = _build_encoder(
+        kind, hidden, heads, communication, flat_dim, uav_extra_dim, relative, relative_scale, num_agents, centralised
+    )
+    core = RecurrentCore(encoder.out_dim + hidden, hidden, recurrent, num_agents)
+    return Critic(encoder, core, action_dim=act_dim, action_hidden=hidden, num_agents=num_agents, centralised=centralised)
