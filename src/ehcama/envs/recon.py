@@ -153,6 +153,9 @@ class ReconEnv:
         self.energy_sum = torch.zeros(B, **f)  # sum_t mean_i E_i(t)
         self.return_sum = torch.zeros(B, **f)  # sum_t mean_i r_i(t)
         self._eye = torch.eye(N, dtype=torch.bool, device=self.device)
+        scale = [1 / self.config.area] * 2 + [1 / self.config.v_max] * 2
+        self._state_scale = torch.tensor(scale, device=self.device)
+        self._poi_cache: tuple[Tensor, Tensor] | None = None
         self._not_eye = ~self._eye
         self._obs: ReconObs | None = None
 
@@ -283,10 +286,10 @@ class ReconEnv:
             raise RuntimeError("call reset() before step()")
         c = self.config
         a = self._check_actions(actions)
-        vel = self.uav_vel + c.acc * a
+        vel = torch.add(self.uav_vel, a, alpha=c.acc)
         speed = vel.norm(dim=-1, keepdim=True)
-        vel = vel * torch.clamp(c.v_max / speed.clamp_min(1e-12), max=1.0)
-        speed = speed.clamp(max=c.v_max).squeeze(-1)
+        vel = vel * (c.v_max / speed).clamp_(max=1.0)  # speed 0 gives inf, clamped to 1
+        speed = speed.squeeze(-1).clamp_(max=c.v_max)
         pos = self.uav_pos + vel
         out_axis = (pos < 0) | (pos > c.area)
         penalty = out_axis.any(-1)
@@ -294,7 +297,7 @@ class ReconEnv:
             pos = pos.clamp(0.0, c.area)
             vel = torch.where(out_axis, torch.zeros_like(vel), vel)
         self.uav_pos, self.uav_vel = pos, vel
-        energy = c.e_hover + speed / c.v_max * c.e_move
+        energy = speed.mul_(c.e_move / c.v_max).add_(c.e_hover)
 
         obs, info = self._observe_and_score(compute_reward=True, energy=energy, penalty=penalty)
         assert info is not None
@@ -331,15 +334,18 @@ class ReconEnv:
         penalty: Tensor | None = None,
     ) -> tuple[ReconObs, StepInfo | None]:
         c = self.config
-        d_uu = pairwise_sq_dist(self.uav_pos, self.uav_pos)  # (B, N, N)
-        d_up = pairwise_sq_dist(self.uav_pos, self.poi_pos)  # (B, N, n)
-        eye = self._eye
-        obs_uav = (d_uu <= c.obs_range**2) | eye
-        obs_poi = d_up <= c.obs_range**2
-        comm = (d_uu <= c.comm_range**2) | eye
+        N = c.num_uavs
+        # One distance computation to every entity (UAVs then PoIs) instead of two: the step is
+        # bound by per-operator overhead at small batches. The diagonal is exactly 0, so every
+        # UAV is its own neighbour in both graphs.
+        d_all = pairwise_sq_dist(self.uav_pos, torch.cat([self.uav_pos, self.poi_pos], dim=1))
+        d_uu, d_up = d_all[..., :N], d_all[..., N:]  # (B, N, N), (B, N, n)
+        observed = d_all <= c.obs_range**2
+        obs_uav, obs_poi = observed[..., :N], observed[..., N:]
+        comm = d_uu <= c.comm_range**2
         obs = ReconObs(
-            uav=torch.cat([self.uav_pos / c.area, self.uav_vel / c.v_max], dim=-1),
-            poi=self.poi_pos / c.area,
+            uav=torch.cat([self.uav_pos, self.uav_vel], dim=-1).mul_(self._state_scale),
+            poi=self._poi_obs(),
             obs_uav=obs_uav,
             obs_poi=obs_poi,
             comm=comm,
@@ -364,6 +370,13 @@ class ReconEnv:
         r_shared = n_shared / n_share.clamp_min(1.0)
         reward = (c.eta1 * r_indv + c.eta2 * r_shared) / energy - penalty.float()
         return obs, StepInfo(cover=cover, energy=energy, penalty=penalty, reward=reward)
+
+    def _poi_obs(self) -> Tensor:
+        """PoI local states; PoIs are static within an episode, so this is cached per tensor
+        (``poi_pos`` is replaced, never written in place, whenever the PoIs change)."""
+        if self._poi_cache is None or self._poi_cache[0] is not self.poi_pos:
+            self._poi_cache = (self.poi_pos, self.poi_pos / self.config.area)
+        return self._poi_cache[1]
 
     def flat_layout(self) -> dict[str, tuple[int, int]]:
         """Slices ``(start, stop)`` of the flat observation vector."""
