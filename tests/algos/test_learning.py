@@ -3,8 +3,9 @@
 Parametrized over the registry, so a new method shows up here automatically. EHCAMA and
 Variant B have their own, stricter checks (tests/algos/test_maxent.py, tests/algos/test_a2c.py).
 A method without an established budget is skipped with that reason, visibly: HAMA and MADDPG
-do not yet beat their untrained selves within 320 episodes of this small scenario (see the
-closing notes of issue #4), and no budget is chosen to force it.
+do not yet beat their untrained selves within 320 episodes of this small scenario, and Variant A
+did in one run (-213.6 -> +160.1) but not in another (-213.6 -> -194.0), so its budget is not
+established either (see the closing notes of issue #4); no budget is chosen to force it.
 """
 
 from __future__ import annotations
@@ -19,7 +20,7 @@ from ehcama.envs import ReconConfig
 from ehcama.train import Trainer
 
 DEDICATED = {"ehcama", "variant-b"}
-BUDGET = {"sac": 160, "ddpg": 320, "dhcama": 320, "variant-a": 320}
+BUDGET = {"sac": 160, "ddpg": 320, "dhcama": 320}
 """Training episodes (6 UAVs, 8 envs, d = 32) after which the method must beat its untrained self."""
 
 
