@@ -76,28 +76,12 @@ def test_sigkill_then_resume_ends_like_an_uninterrupted_run(tmp_path, capsys, re
     assert run_cli(capsys, "train", "--resume", str(run))[0] == 0
 
 
-def test_resume_in_process_from_every_checkpoint_is_exact(tmp_path):
+def test_resume_in_process_from_every_checkpoint_is_exact(tmp_path, interrupt_after_checkpoint):
     cfg = replace(preset("smoke"), device="cpu", episodes=16, checkpoint_every=4, eval_every=8, final_eval_episodes=4)
     full = tmp_path / "full"
     Trainer(cfg, full, progress=False).train()
-
-    class Stop(Exception):
-        pass
-
     part = tmp_path / "part"
-    trainer = Trainer(cfg, part, progress=False)
-    original = trainer.checkpoint
-    calls = []
-
-    def checkpoint_then_die() -> None:
-        original()
-        calls.append(1)
-        if len(calls) == 2:  # killed right after the checkpoint at 8 episodes
-            raise Stop
-
-    trainer.checkpoint = checkpoint_then_die  # type: ignore[method-assign]
-    with pytest.raises(Stop):
-        trainer.train()
+    interrupt_after_checkpoint(cfg, part, 2)  # killed right after the checkpoint at 8 episodes
     Trainer(cfg, part, progress=False).train(resume=True)
     assert results(part) == results(full)
     assert rows(part / "metrics.csv") == rows(full / "metrics.csv")

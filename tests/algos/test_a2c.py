@@ -182,27 +182,15 @@ def _rows(path):
 
 
 @pytest.mark.parametrize("rollout_length", [5, 10], ids=["at-rollout-boundary", "mid-rollout"])
-def test_resume_in_process_after_a_checkpoint_is_exact(tmp_path, rollout_length):
+def test_resume_in_process_after_a_checkpoint_is_exact(tmp_path, rollout_length, interrupt_after_checkpoint):
     """Horizon 25: rollouts of 5 end with the episodes, so a checkpoint holds an empty rollout;
     rollouts of 10 do not, so the checkpoint must carry the 5 timeslots collected so far."""
     cfg = smoke(episodes=8, checkpoint_every=4, eval_every=4, eval_episodes=2, final_eval_episodes=4, rollout_length=rollout_length)
     full = tmp_path / "full"
     Trainer(cfg, full, progress=False).train()
 
-    class Stop(Exception):
-        pass
-
     part = tmp_path / "part"
-    trainer = Trainer(cfg, part, progress=False)
-    original = trainer.checkpoint
-
-    def checkpoint_then_die() -> None:
-        original()
-        raise Stop
-
-    trainer.checkpoint = checkpoint_then_die  # type: ignore[method-assign]
-    with pytest.raises(Stop):
-        trainer.train()
+    interrupt_after_checkpoint(cfg, part, 1)
     payload = load_checkpoint(part / "checkpoints" / "last.pt")
     assert payload["counters"]["episodes"] == 4
     assert len(payload["rollout"]["steps"]) == cfg.env.horizon % rollout_length

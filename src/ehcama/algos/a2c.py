@@ -33,7 +33,7 @@ from ehcama.algos.registry import MethodSpec
 from ehcama.config import TrainConfig
 from ehcama.envs.obs import ReconObs
 from ehcama.nn import QHead, RecurrentCore
-from ehcama.nn.networks import Encoder, EncoderKind, _build_encoder
+from ehcama.nn.networks import Encoder, EncoderKind, build_encoder
 from ehcama.rollout import RolloutBatch
 
 
@@ -75,7 +75,7 @@ def build_value(
     relative_scale: float = 1.0,
 ) -> ValueNetwork:
     """A shared state-value network with the same parts as :func:`ehcama.nn.build_actor`."""
-    encoder = _build_encoder(kind, hidden, heads, communication, flat_dim, 0, relative, relative_scale)
+    encoder = build_encoder(kind, hidden, heads, communication, flat_dim, 0, relative, relative_scale)
     return ValueNetwork(encoder, RecurrentCore(encoder.out_dim, hidden, recurrent))
 
 

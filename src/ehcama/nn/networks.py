@@ -251,7 +251,7 @@ class Critic(nn.Module):
         return action.reshape(b, n, n * a)
 
 
-def _build_encoder(
+def build_encoder(
     kind: EncoderKind,
     hidden: int,
     heads: int,
@@ -314,7 +314,7 @@ def build_actor(
     Returns:
         The :class:`Actor`.
     """
-    encoder = _build_encoder(kind, hidden, heads, communication, flat_dim, 0, relative, relative_scale, num_agents)
+    encoder = build_encoder(kind, hidden, heads, communication, flat_dim, 0, relative, relative_scale, num_agents)
     core = RecurrentCore(encoder.out_dim, hidden, recurrent, num_agents)
     head: PolicyHead
     if policy == "gaussian":
@@ -361,7 +361,7 @@ def build_critic(
     Returns:
         The :class:`Critic`.
     """
-    encoder = _build_encoder(
+    encoder = build_encoder(
         kind, hidden, heads, communication, flat_dim, uav_extra_dim, relative, relative_scale, num_agents, centralised
     )
     core = RecurrentCore(encoder.out_dim + hidden, hidden, recurrent, num_agents)
