@@ -275,6 +275,75 @@ def train(ctx: click.Context, method: str, uavs: int, preset_name: str, seed: in
     click.echo(f"run directory: {out} (trained {result['train_episodes']} episodes in {result['train_wall_s']} s)")
 
 
+def _int_list(option: str, text: str | None) -> tuple[int, ...] | None:
+    """A comma-separated list of integers, e.g. ``--uavs 10,20,30``."""
+    if text is None:
+        return None
+    try:
+        return tuple(int(v) for v in text.split(","))
+    except ValueError:
+        _fail(f"{option} must be a comma-separated list of integers (e.g. 10,20,30), got {text!r}")
+    raise AssertionError  # unreachable: _fail raises
+
+
+@app.command()
+@click.argument("experiment", metavar="scalability|transfer|ablation")
+@click.option("--preset", "preset_name", default="quick", show_default=True, help="paper, quick or smoke.")
+@click.option("--out", default=None, type=click.Path(path_type=Path),
+              help="Experiment directory (default: results/PRESET; experiments into the same one share training runs).")
+@click.option("--methods", default=None, help="Comma-separated methods (default: the paper's for this experiment).")
+@click.option("--uavs", default=None, help="Comma-separated team sizes trained at (default: the preset's, 10,20,30,40,50).")
+@click.option("--large", default=None, help="transfer: comma-separated team sizes beyond the paper, evaluated only (default: 100,200,500,1000).")
+@click.option("--transfer-from", default=None, type=int, help="transfer: team size the transferred policies are trained at; ablation: its N (default 20).")
+@click.option("--seeds", default=None, help="Comma-separated seeds (default: the preset's).")
+@click.option("--set", "overrides", multiple=True, metavar="KEY=VALUE", help="Override a TrainConfig field of every trial; repeatable.")
+@click.option("--cpus-per-trial", default=1.0, show_default=True, help="CPUs requested per trial (torch threads follow).")
+@click.option("--gpus-per-trial", default=0.0, show_default=True, help="GPUs requested per trial (fractions share a GPU).")
+@click.option("--address", default=None, help="Ray cluster address (default: $RAY_ADDRESS, else a local Ray on this machine).")
+@click.option("--max-concurrent", default=0, show_default=True, help="Trials at once (0: as many as the resources allow).")
+@click.option("--backend", default="ray", show_default=True, help="ray (Ray Tune) or local (this process, one trial at a time).")
+def experiment(experiment: str, preset_name: str, out: Path | None, methods: str | None, uavs: str | None, large: str | None,
+               transfer_from: int | None, seeds: str | None, overrides: tuple[str, ...], cpus_per_trial: float,
+               gpus_per_trial: float, address: str | None, max_concurrent: int, backend: str) -> None:  # fmt: skip
+    """Run one of the paper's experiments and write its results CSV, Markdown table and figure."""
+    from ehcama.experiments import make_plan, run_experiment
+
+    _nonnegative("--max-concurrent", max_concurrent)
+    plan = make_plan(
+        experiment, preset_name,
+        methods=tuple(m.strip() for m in methods.split(",")) if methods else None,
+        uavs=_int_list("--uavs", uavs), large=_int_list("--large", large), seeds=_int_list("--seeds", seeds),
+        transfer_from=transfer_from, overrides=_parse_overrides(overrides) or None,
+    )  # fmt: skip
+    out = out if out is not None else Path("results") / preset_name
+    summary = run_experiment(plan, out, backend=backend, cpus_per_trial=cpus_per_trial, gpus_per_trial=gpus_per_trial,
+                             address=address, max_concurrent=max_concurrent, echo=click.echo)  # fmt: skip
+    results = summary["results"]
+    click.echo((out / f"{plan.experiment}.md").read_text())
+    for path in (*results["paths"].values(), *summary["figures"]):
+        click.echo(f"wrote {path}")
+    click.echo(f"{summary['ran']} trials run, {summary['skipped']} reused, in {summary['wall_s']:.0f} s")
+    if summary["errors"] or results["missing"]:
+        for line in summary["errors"]:
+            click.echo(f"ehcama: trial failed: {line}", err=True)
+        _fail(f"{len(results['missing'])} of {summary['trials']} trials have no result; run the same command again to retry them")
+
+
+@app.command()
+@click.argument("directory", type=click.Path(path_type=Path))
+def plot(directory: Path) -> None:
+    """Redraw the figures of an experiment directory from its result files."""
+    from ehcama.experiments import draw
+
+    if not directory.is_dir():
+        _fail(f"{directory} is not a directory")
+    drawn = draw(directory)
+    if not drawn:
+        _fail(f"{directory} holds no experiment results (scalability.csv, transfer.csv or ablation_curves.csv)")
+    for path in drawn:
+        click.echo(f"wrote {path}")
+
+
 def main(argv: list[str] | None = None) -> int:
     """Entry point: runs the app and turns user errors into one line and exit code 2."""
     args = sys.argv[1:] if argv is None else argv

@@ -1,0 +1,34 @@
+"""The paper's experiments: scalability (Fig. 4), zero-shot transfer (Fig. 5), ablation (Fig. 6).
+
+    from ehcama.experiments import make_plan, run_experiment
+    run_experiment(make_plan("scalability", "quick"), "results/quick")
+
+writes ``results/quick/scalability.{csv,md,png,json}`` and one trial directory per training run
+under ``results/quick/trials/``; the grid runs through Ray Tune (see :mod:`.runner`).
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Any
+
+from ehcama.experiments.figures import draw
+from ehcama.experiments.plan import BUDGETS, DEFAULT_METHODS, EXPERIMENTS, ExperimentPlan, TrialSpec, make_plan
+from ehcama.experiments.results import write_results
+from ehcama.experiments.runner import run_plan
+from ehcama.experiments.trial import execute_trial
+
+
+def run_experiment(plan: ExperimentPlan, out: Path, **options: Any) -> dict[str, Any]:
+    """Run ``plan`` into ``out`` (see :func:`run_plan` for the options), then write its result
+    files and figure from the trial directories; returns the run summary with ``results``."""
+    summary = run_plan(plan, Path(out), **options)
+    summary["results"] = write_results(plan, Path(out))
+    summary["figures"] = draw(Path(out), (plan.experiment,)) if summary["results"]["rows"] else []
+    return summary
+
+
+__all__ = [
+    "BUDGETS", "DEFAULT_METHODS", "EXPERIMENTS", "ExperimentPlan", "TrialSpec", "draw", "execute_trial", "make_plan",
+    "run_experiment", "run_plan", "write_results",
+]  # fmt: skip

@@ -1,0 +1,131 @@
+"""Figures 4, 5 and 6 from the result files only (``ehcama plot DIR`` redraws them).
+
+- ``scalability.png``: CFE, coverage, fairness and energy against N, one line per method, with a
+  band for the 95% bootstrap interval over seeds.
+- ``transfer.png``: the same four panels against the evaluated N (log scale): solid lines are
+  the policies trained at the source N and run unchanged, dashed markers the ones trained at
+  that N.
+- ``ablation.png``: CFE of the periodic evaluations against training episodes, one line per
+  method, band over seeds.
+"""
+
+from __future__ import annotations
+
+from collections import Counter
+from pathlib import Path
+from typing import Any
+
+import matplotlib
+
+matplotlib.use("Agg")
+import matplotlib.pyplot as plt  # noqa: E402
+
+from ehcama.experiments.results import group_stats, read_rows  # noqa: E402
+
+PANELS: tuple[tuple[str, str], ...] = (("cfe", "CFE"), ("coverage", "coverage C"), ("fairness", "fairness F"), ("energy", "energy E"))
+COLOURS: dict[str, str] = {
+    "ehcama": "tab:red", "dhcama": "tab:blue", "ddpg": "tab:green", "sac": "tab:purple", "hama": "tab:orange",
+    "maddpg": "tab:brown", "variant-a": "tab:pink", "variant-b": "tab:cyan",
+}  # fmt: skip
+
+
+def _save(fig: Any, out: Path) -> Path:
+    tmp = out.with_name(f".{out.stem}.tmp.png")
+    fig.savefig(tmp, dpi=110)
+    plt.close(fig)
+    tmp.replace(out)
+    return out
+
+
+def _methods(rows: list[dict[str, Any]]) -> list[str]:
+    return list(dict.fromkeys(r["method"] for r in rows))
+
+
+def _line(ax: Any, stats: list[dict[str, Any]], x: str, metric: str, method: str, **style: Any) -> None:
+    stats = sorted(stats, key=lambda s: s[x])
+    xs = [s[x] for s in stats]
+    ax.plot(xs, [s[metric][0] for s in stats], color=COLOURS.get(method), **style)
+    ax.fill_between(xs, [s[metric][1] for s in stats], [s[metric][2] for s in stats], color=COLOURS.get(method), alpha=0.15, lw=0)
+
+
+def scalability_figure(csv_path: Path, out: Path) -> Path:
+    rows = read_rows(csv_path)
+    fig, axes = plt.subplots(2, 2, figsize=(10, 7.5))
+    stats = group_stats(rows, ("method", "eval_uavs"))
+    for ax, (metric, label) in zip(axes.flat, PANELS, strict=True):
+        for method in _methods(rows):
+            _line(ax, [s for s in stats if s["method"] == method], "eval_uavs", metric, method, marker="o", label=method)
+        ax.set_xlabel("number of UAVs N")
+        ax.set_ylabel(label)
+        ax.grid(alpha=0.3)
+    axes[0, 0].legend(fontsize=8)
+    fig.suptitle("Scalability: trained and evaluated at N (mean over seeds, 95% bootstrap band)")
+    fig.tight_layout()
+    return _save(fig, out)
+
+
+def transfer_source(rows: list[dict[str, Any]]) -> float:
+    """The trained N of the transferred policies: the one evaluated at the most team sizes."""
+    counts = Counter(r["trained_uavs"] for r in rows if r["trained_uavs"] != r["eval_uavs"])
+    if not counts:
+        raise ValueError("the transfer results hold no policy evaluated at another team size")
+    return counts.most_common(1)[0][0]
+
+
+def transfer_figure(csv_path: Path, out: Path) -> Path:
+    rows = read_rows(csv_path)
+    source = transfer_source(rows)
+    moved = group_stats([r for r in rows if r["trained_uavs"] == source], ("method", "eval_uavs"))
+    native = group_stats([r for r in rows if r["trained_uavs"] == r["eval_uavs"]], ("method", "eval_uavs"))
+    fig, axes = plt.subplots(2, 2, figsize=(10, 7.5))
+    for ax, (metric, label) in zip(axes.flat, PANELS, strict=True):
+        for method in _methods(rows):
+            _line(ax, [s for s in moved if s["method"] == method], "eval_uavs", metric, method, marker="o",
+                  label=f"{method} trained at {int(source)}")  # fmt: skip
+            _line(ax, [s for s in native if s["method"] == method], "eval_uavs", metric, method, marker="s",
+                  ls="--", mfc="none", label=f"{method} trained at N")  # fmt: skip
+        ax.axvline(source, color="0.5", lw=0.8, ls=":")
+        ax.set_xscale("log")
+        ax.set_xlabel("number of UAVs N (evaluated)")
+        ax.set_ylabel(label)
+        ax.grid(alpha=0.3, which="both")
+    axes[0, 0].legend(fontsize=7)
+    fig.suptitle(f"Zero-shot transfer from N = {int(source)} (mean over seeds, 95% bootstrap band)")
+    fig.tight_layout()
+    return _save(fig, out)
+
+
+def ablation_figure(csv_path: Path, out: Path) -> Path:
+    rows = read_rows(csv_path)
+    stats = group_stats(rows, ("method", "episode"), ("cfe",))
+    fig, ax = plt.subplots(figsize=(7, 4.5))
+    for method in _methods(rows):
+        _line(ax, [s for s in stats if s["method"] == method], "episode", "cfe", method, marker=".", label=method)
+    ax.set_xlabel("training episodes")
+    ax.set_ylabel("CFE (evaluation, mean action)")
+    ax.grid(alpha=0.3)
+    ax.legend(fontsize=8)
+    seeds = len({r["seed"] for r in rows})
+    ax.set_title(f"Ablation: learning curves ({seeds} seeds, 95% bootstrap band)")
+    fig.tight_layout()
+    return _save(fig, out)
+
+
+FIGURES = {
+    "scalability": ("scalability.csv", scalability_figure),
+    "transfer": ("transfer.csv", transfer_figure),
+    "ablation": ("ablation_curves.csv", ablation_figure),
+}
+
+
+def draw(out_dir: Path, experiments: tuple[str, ...] | None = None) -> list[Path]:
+    """Redraw the figure of every experiment whose result file is in ``out_dir``."""
+    out_dir = Path(out_dir)
+    drawn = []
+    for name, (source, fn) in FIGURES.items():
+        if experiments is not None and name not in experiments:
+            continue
+        path = out_dir / source
+        if path.is_file() and path.stat().st_size > 0 and len(read_rows(path)) > 0:
+            drawn.append(fn(path, out_dir / f"{name}.png"))
+    return drawn

@@ -1,0 +1,204 @@
+"""The paper's experiments (SPEC section 4) as grids of trials.
+
+A *trial* is one training run (method, team size N, seed, resolved :class:`TrainConfig`) plus the
+team sizes it is evaluated at. Its key is derived from the training config, so two experiments
+that need the same training run share one trial directory: ``transfer`` reuses the runs of
+``scalability`` trained into the same ``--out``, and ``ablation`` reuses EHCAMA's and DHCAMA's
+runs at N = 20. A trial that is asked for more evaluations than it has only runs those.
+
+Presets (the per-run budget of ``quick`` is smaller than ``ehcama train --preset quick``, so
+that the whole scalability grid fits a 2-core CPU):
+
+- ``paper``: the paper's training preset per run, 5 seeds (3 for the ablation), 10K evaluation
+  episodes per point (1K at the large teams); GPU or cluster scale.
+- ``quick``: the ``quick`` training preset at 120 training episodes per run (1K warm-up
+  timeslots, the paper's value), 2 seeds (3 for the ablation), 32 evaluation episodes per point
+  (8 at the large teams).
+- ``smoke``: the ``smoke`` training preset, N in {4, 6}, transfer to 12, one seed (two for the
+  ablation band); seconds per trial, for tests.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+from dataclasses import dataclass, field, replace
+from typing import Any
+
+from ehcama.algos import METHODS, get_method
+from ehcama.config import PRESETS, TrainConfig, preset
+
+EXPERIMENTS: tuple[str, ...] = ("scalability", "transfer", "ablation")
+
+DEFAULT_METHODS: dict[str, tuple[str, ...]] = {
+    "scalability": ("ehcama", "dhcama", "ddpg", "sac", "hama", "maddpg"),
+    "transfer": ("ehcama", "dhcama", "hama"),
+    "ablation": ("ehcama", "dhcama", "variant-a", "variant-b"),
+}
+"""The methods of Figures 4, 5 and 6."""
+
+
+@dataclass(frozen=True)
+class Budget:
+    """What a preset of the experiments costs: seeds, team sizes and evaluation episodes."""
+
+    seeds: tuple[int, ...]
+    ablation_seeds: tuple[int, ...]
+    uavs: tuple[int, ...]
+    """Team sizes trained at (scalability) and compared against in transfer."""
+    large: tuple[int, ...]
+    """Team sizes beyond the paper that transfer evaluates at (never trained at)."""
+    transfer_from: int
+    """The team size the transferred models are trained at (paper: 20); also the ablation's N."""
+    eval_episodes: int
+    large_eval_episodes: int
+    overrides: dict[str, Any] = field(default_factory=dict)
+    """TrainConfig fields replaced in the training preset of the same name."""
+
+
+BUDGETS: dict[str, Budget] = {
+    "paper": Budget(
+        seeds=(0, 1, 2, 3, 4), ablation_seeds=(0, 1, 2), uavs=(10, 20, 30, 40, 50),
+        large=(100, 200, 500, 1000), transfer_from=20, eval_episodes=10_000, large_eval_episodes=1_000,
+        overrides={"eval_every": 1_000, "eval_episodes": 50, "final_eval_episodes": 100, "gif": False},
+    ),
+    "quick": Budget(
+        seeds=(0, 1), ablation_seeds=(0, 1, 2), uavs=(10, 20, 30, 40, 50),
+        large=(100, 200, 500, 1000), transfer_from=20, eval_episodes=32, large_eval_episodes=8,
+        overrides={"episodes": 120, "warmup_timeslots": 1_000, "eval_every": 20, "eval_episodes": 16,
+                   "final_eval_episodes": 16, "checkpoint_every": 40, "gif": False},
+    ),
+    "smoke": Budget(
+        seeds=(0,), ablation_seeds=(0, 1), uavs=(4, 6), large=(12,), transfer_from=4,
+        eval_episodes=4, large_eval_episodes=2, overrides={"eval_every": 4, "checkpoint_every": 4},
+    ),
+}  # fmt: skip
+
+
+@dataclass(frozen=True)
+class TrialSpec:
+    """One training run and the team sizes its policy is evaluated at."""
+
+    method: str
+    uavs: int
+    seed: int
+    config: dict[str, Any]
+    """The resolved TrainConfig (``TrainConfig.to_dict``); threads and device are chosen where
+    the trial runs, not here, so a trial is the same trial on any machine."""
+    evals: tuple[int, ...]
+    eval_episodes: tuple[int, ...]
+    """Evaluation episodes at each of ``evals``."""
+
+    @property
+    def key(self) -> str:
+        digest = hashlib.sha256(json.dumps(self.config, sort_keys=True).encode()).hexdigest()[:8]
+        return f"{self.method}-n{self.uavs}-s{self.seed}-{digest}"
+
+    def train_config(self) -> TrainConfig:
+        return TrainConfig.from_dict(self.config)
+
+    def to_dict(self) -> dict[str, Any]:
+        return {"method": self.method, "uavs": self.uavs, "seed": self.seed, "config": self.config,
+                "evals": list(self.evals), "eval_episodes": list(self.eval_episodes)}  # fmt: skip
+
+    @classmethod
+    def from_dict(cls, data: dict[str, Any]) -> TrialSpec:
+        return cls(data["method"], int(data["uavs"]), int(data["seed"]), data["config"],
+                   tuple(int(n) for n in data["evals"]), tuple(int(e) for e in data["eval_episodes"]))  # fmt: skip
+
+
+@dataclass(frozen=True)
+class ExperimentPlan:
+    """The trials of one experiment and what its results and figure are made of."""
+
+    experiment: str
+    preset: str
+    methods: tuple[str, ...]
+    uavs: tuple[int, ...]
+    large: tuple[int, ...]
+    seeds: tuple[int, ...]
+    transfer_from: int
+    trials: tuple[TrialSpec, ...]
+
+    def to_dict(self) -> dict[str, Any]:
+        return {"experiment": self.experiment, "preset": self.preset, "methods": list(self.methods),
+                "uavs": list(self.uavs), "large": list(self.large), "seeds": list(self.seeds),
+                "transfer_from": self.transfer_from, "trials": [t.key for t in self.trials]}  # fmt: skip
+
+
+def _ints(name: str, values: Any, low: int) -> tuple[int, ...]:
+    out = tuple(values)
+    if not out or any(isinstance(v, bool) or not isinstance(v, int) or v < low for v in out):
+        raise ValueError(f"{name} must be a non-empty list of integers >= {low}, got {','.join(map(str, out)) or 'nothing'}")
+    if len(set(out)) != len(out):
+        raise ValueError(f"{name} lists a value twice: {','.join(map(str, out))}")
+    return out
+
+
+def train_config(preset_name: str, method: str, uavs: int, seed: int, overrides: dict[str, Any] | None = None) -> TrainConfig:
+    """The training config of one trial: the training preset with the experiment budget's
+    overrides, then the user's."""
+    cfg = preset(preset_name, method=method, num_uavs=uavs, seed=seed)
+    cfg = cfg.with_overrides(BUDGETS[preset_name].overrides)
+    return cfg.with_overrides(overrides) if overrides else cfg
+
+
+def make_plan(
+    experiment: str,
+    preset_name: str = "quick",
+    methods: tuple[str, ...] | None = None,
+    uavs: tuple[int, ...] | None = None,
+    large: tuple[int, ...] | None = None,
+    seeds: tuple[int, ...] | None = None,
+    transfer_from: int | None = None,
+    overrides: dict[str, Any] | None = None,
+) -> ExperimentPlan:
+    """The trials of ``experiment`` at ``preset_name``; ``None`` takes the preset's value.
+
+    Raises:
+        ValueError: one line naming the bad option and the accepted values.
+    """
+    if experiment not in EXPERIMENTS:
+        raise ValueError(f"experiment must be one of {', '.join(EXPERIMENTS)}, got {experiment!r}")
+    if preset_name not in PRESETS:
+        raise ValueError(f"preset must be one of {', '.join(PRESETS)}, got {preset_name!r}")
+    budget = BUDGETS[preset_name]
+    methods = tuple(methods) if methods else DEFAULT_METHODS[experiment]
+    for m in methods:
+        if m not in METHODS:
+            raise ValueError(f"unknown method {m!r}; accepted: {', '.join(METHODS)}")
+    if len(set(methods)) != len(methods):
+        raise ValueError(f"methods lists a method twice: {','.join(methods)}")
+    if experiment == "transfer":
+        fixed = [m for m in methods if not get_method(m).sharing]
+        if fixed:
+            raise ValueError(f"{', '.join(fixed)} has one network per UAV and cannot run at another team size; "
+                             f"transfer accepts parameter-sharing methods: {', '.join(m for m in METHODS if get_method(m).sharing)}")
+    default_seeds = budget.ablation_seeds if experiment == "ablation" else budget.seeds
+    seeds = _ints("seeds", seeds if seeds is not None else default_seeds, 0)
+    uavs = _ints("uavs", uavs if uavs is not None else budget.uavs, 1)
+    large = _ints("large", large if large is not None else budget.large, 1) if experiment == "transfer" else ()
+    source = transfer_from if transfer_from is not None else budget.transfer_from
+    _ints("transfer-from", (source,), 1)
+    if experiment == "ablation":
+        uavs = (source,)
+
+    def spec(method: str, n: int, seed: int, evals: tuple[int, ...]) -> TrialSpec:
+        cfg = train_config(preset_name, method, n, seed, overrides)
+        episodes = tuple(budget.large_eval_episodes if e in large and e not in uavs else budget.eval_episodes for e in evals)
+        return TrialSpec(method, n, seed, cfg.to_dict(), evals, episodes)
+
+    trials: list[TrialSpec] = []
+    for method in methods:
+        for seed in seeds:
+            if experiment == "transfer":
+                targets = tuple(dict.fromkeys((*uavs, *large)))
+                trials.append(spec(method, source, seed, targets))
+                trials += [spec(method, n, seed, (n,)) for n in uavs if n != source]
+            else:
+                trials += [spec(method, n, seed, (n,)) for n in uavs]
+    return ExperimentPlan(experiment, preset_name, methods, uavs, large, seeds, source, tuple(trials))
+
+
+def with_evals(spec: TrialSpec, evals: tuple[int, ...], episodes: tuple[int, ...]) -> TrialSpec:
+    return replace(spec, evals=evals, eval_episodes=episodes)

@@ -1,0 +1,116 @@
+"""The result files of an experiment, assembled from its trial directories.
+
+``<experiment>.csv``   tidy rows: method, trained N, evaluated N, seed, the five metrics,
+                       training episodes and wall time, evaluation episodes and wall time
+``<experiment>.md``    means over seeds with 95% bootstrap intervals
+``ablation_curves.csv``(ablation only) CFE and the other metrics of the periodic evaluations
+                       against training episodes, per method and seed
+"""
+
+from __future__ import annotations
+
+import csv
+import io
+from collections import defaultdict
+from pathlib import Path
+from typing import Any
+
+from ehcama.evaluation import METRICS
+from ehcama.experiments.plan import ExperimentPlan
+from ehcama.experiments.runner import trial_dir
+from ehcama.experiments.trial import CURVE_FIELDS, ROW_FIELDS, read_result
+from ehcama.io import atomic_write_text
+from ehcama.stats import bootstrap_ci
+
+TABLE_METRICS: tuple[str, ...] = ("cfe", "coverage", "fairness", "energy", "return")
+
+
+def collect(plan: ExperimentPlan, out: Path) -> tuple[list[dict[str, Any]], list[dict[str, Any]], list[str]]:
+    """(rows, curve rows, keys of the trials without a result) of the plan's trials in ``out``."""
+    rows, curves, missing = [], [], []
+    for spec in plan.trials:
+        result = read_result(trial_dir(out, spec))
+        if result is None:
+            missing.append(spec.key)
+            continue
+        wanted = set(spec.evals)
+        rows += [r for r in result["rows"] if int(r["eval_uavs"]) in wanted]
+        curves += result.get("curve", [])
+    rows.sort(key=lambda r: (plan.methods.index(r["method"]), int(r["trained_uavs"]), int(r["eval_uavs"]), int(r["seed"])))
+    curves.sort(key=lambda r: (plan.methods.index(r["method"]), int(r["seed"]), int(r["episode"])))
+    return rows, curves, missing
+
+
+def _csv(rows: list[dict[str, Any]], fields: tuple[str, ...]) -> str:
+    buf = io.StringIO()
+    writer = csv.DictWriter(buf, fieldnames=list(fields), extrasaction="ignore", lineterminator="\n")
+    writer.writeheader()
+    writer.writerows(rows)
+    return buf.getvalue()
+
+
+def read_rows(path: Path) -> list[dict[str, Any]]:
+    """Rows of a results or curve CSV with numbers parsed."""
+    with open(path, newline="") as handle:
+        raw = list(csv.DictReader(handle))
+    out = []
+    for r in raw:
+        out.append({k: (v if k == "method" else float(v)) for k, v in r.items()})
+    return out
+
+
+def group_stats(rows: list[dict[str, Any]], keys: tuple[str, ...], metrics: tuple[str, ...] = TABLE_METRICS) -> list[dict[str, Any]]:
+    """Mean and 95% bootstrap interval over seeds of each metric, per group of ``keys``."""
+    groups: dict[tuple, list[dict[str, Any]]] = defaultdict(list)
+    for r in rows:
+        groups[tuple(r[k] for k in keys)].append(r)
+    out = []
+    for group, members in groups.items():
+        entry: dict[str, Any] = dict(zip(keys, group, strict=True))
+        entry["seeds"] = len(members)
+        for m in metrics:
+            entry[m] = bootstrap_ci([float(r[m]) for r in members])
+        out.append(entry)
+    return out
+
+
+def markdown(plan: ExperimentPlan, rows: list[dict[str, Any]], curves: list[dict[str, Any]]) -> str:
+    """Means over seeds with 95% bootstrap intervals, one row per (method, trained N, evaluated N)."""
+
+    def cell(stat: tuple[float, float, float]) -> str:
+        return f"{stat[0]:.3f} [{stat[1]:.3f}, {stat[2]:.3f}]"
+
+    head = ("| method | trained N | evaluated N | seeds | " + " | ".join(TABLE_METRICS) + " |\n"
+            + "|---|---:|---:|---:|" + "---|" * len(TABLE_METRICS) + "\n")  # fmt: skip
+    lines = [f"| {g['method']} | {int(g['trained_uavs'])} | {int(g['eval_uavs'])} | {g['seeds']} | "
+             + " | ".join(cell(g[m]) for m in TABLE_METRICS) + " |"
+             for g in group_stats(rows, ("method", "trained_uavs", "eval_uavs"))]  # fmt: skip
+    text = (f"{plan.experiment}, preset {plan.preset}: mean over seeds [95% bootstrap interval over seeds]; "
+            "each seed's value is the mean over its evaluation episodes (mean action).\n\n" + head + "\n".join(lines) + "\n")  # fmt: skip
+    if curves:
+        last = max(int(c["episode"]) for c in curves)
+        final = [c for c in curves if int(c["episode"]) == last]
+        text += f"\nLearning curves: CFE of the periodic evaluations at {last} training episodes, and its mean over the whole curve.\n\n"
+        text += "| method | seeds | CFE at the end | mean CFE over the curve |\n|---|---:|---|---|\n"
+        means = []
+        for c in group_stats(curves, ("method", "seed"), ("cfe",)):
+            means.append({"method": c["method"], "seed": c["seed"], "cfe": c["cfe"][0]})
+        for method in plan.methods:
+            end = [c["cfe"] for c in final if c["method"] == method]
+            avg = [c["cfe"] for c in means if c["method"] == method]
+            if end:
+                text += f"| {method} | {len(end)} | {cell(bootstrap_ci(end))} | {cell(bootstrap_ci(avg))} |\n"
+    return text
+
+
+def write_results(plan: ExperimentPlan, out: Path) -> dict[str, Any]:
+    """Write the CSV (and curves) and the Markdown table of ``plan`` from its trial directories."""
+    rows, curves, missing = collect(plan, out)
+    out = Path(out)
+    paths = {"csv": out / f"{plan.experiment}.csv", "md": out / f"{plan.experiment}.md"}
+    atomic_write_text(paths["csv"], _csv(rows, ROW_FIELDS))
+    if plan.experiment == "ablation":
+        paths["curves"] = out / "ablation_curves.csv"
+        atomic_write_text(paths["curves"], _csv(curves, CURVE_FIELDS))
+    atomic_write_text(paths["md"], markdown(plan, rows, curves if plan.experiment == "ablation" else []))
+    return {"rows": len(rows), "missing": missing, "paths": paths}

@@ -1,0 +1,150 @@
+"""Running an experiment's grid of trials through Ray Tune, on one machine or a cluster.
+
+``ray.init()`` starts a local Ray on this machine; with ``address`` (or ``RAY_ADDRESS`` in the
+environment) the same grid runs on an existing cluster. Each trial is a Tune function trainable
+with its own CPU/GPU request; torch's intra-op threads follow the trial's CPUs.
+
+Nothing is lost and nothing is done twice: trials whose result already covers what the plan
+asks are not sent to Tune at all, and an unfinished trial resumes from its own checkpoint in
+its trial directory (Tune's retry after a crashed worker does the same). On a cluster, ``out``
+must be a path every node sees (NFS or similar) for the resume to find the checkpoints; each
+trial's result also comes back to the driver through Tune, so the result files are complete
+even without shared storage.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import os
+import time
+from pathlib import Path
+from typing import Any
+
+from ehcama import __version__
+from ehcama.experiments.plan import ExperimentPlan, TrialSpec
+from ehcama.experiments.trial import execute_trial, is_finished, store_result
+from ehcama.io import atomic_write_json
+
+
+def trial_dir(out: Path, spec: TrialSpec) -> Path:
+    return Path(out) / "trials" / spec.key
+
+
+def _tune_trial(config: dict[str, Any], specs: dict[str, dict[str, Any]]) -> None:
+    """The Tune function trainable: one trial (``config["trial"]`` is its key), reported once
+    with its whole result."""
+    from ray import tune
+
+    spec = TrialSpec.from_dict(specs[config["trial"]])
+    result = execute_trial(spec, trial_dir(Path(config["out"]), spec), threads=config["threads"])
+    main = next((r for r in result["rows"] if int(r["eval_uavs"]) == spec.uavs), result["rows"][0])
+    tune.report({"cfe": main["cfe"], "return": main["return"], "result_json": json.dumps(result)})
+
+
+def _run_local(pending: list[TrialSpec], out: Path, threads: int) -> list[str]:
+    """The same trials in this process, one after another (``backend="local"``: no Ray)."""
+    errors = []
+    for spec in pending:
+        try:
+            execute_trial(spec, trial_dir(out, spec), threads=threads)
+        except Exception as exc:  # report every failed trial, keep the others
+            errors.append(f"{spec.key}: {type(exc).__name__}: {str(exc).strip().splitlines()[0] if str(exc).strip() else ''}")
+    return errors
+
+
+def _run_tune(pending: list[TrialSpec], out: Path, name: str, cpus: float, gpus: float, address: str | None,
+              max_concurrent: int, verbose: int) -> list[str]:  # fmt: skip
+    try:
+        import ray
+        from ray import tune
+    except ImportError:
+        raise ValueError("experiments run through Ray Tune, which is not installed: pip install 'ehcama[ray]'") from None
+    address = address or os.environ.get("RAY_ADDRESS") or None
+    if not ray.is_initialized():
+        if address:
+            ray.init(address=address, log_to_driver=verbose > 1)
+        else:
+            ray.init(include_dashboard=False, log_to_driver=verbose > 1)
+    threads = max(1, math.floor(cpus))
+    specs = {s.key: s.to_dict() for s in pending}
+    trainable = tune.with_resources(tune.with_parameters(_tune_trial, specs=specs), {"cpu": cpus, "gpu": gpus})
+    tuner = tune.Tuner(
+        trainable,
+        param_space={"trial": tune.grid_search(list(specs)), "out": str(out.resolve()), "threads": threads},
+        tune_config=tune.TuneConfig(max_concurrent_trials=max_concurrent or None, trial_dirname_creator=lambda t: t.config["trial"]),
+        run_config=tune.RunConfig(name=name, storage_path=str((out / "ray").resolve()), verbose=verbose,
+                                  failure_config=tune.FailureConfig(max_failures=1)),
+    )  # fmt: skip
+    grid = tuner.fit()
+    errors = []
+    for result in grid:
+        spec = TrialSpec.from_dict(specs[result.config["trial"]])
+        if result.error is not None:
+            text = str(result.error).strip().splitlines()
+            errors.append(f"{spec.key}: {text[-1] if text else type(result.error).__name__}")
+        elif result.metrics and "result_json" in result.metrics:
+            store_result(trial_dir(out, spec), json.loads(result.metrics["result_json"]))
+    return errors
+
+
+def run_plan(
+    plan: ExperimentPlan,
+    out: Path,
+    backend: str = "ray",
+    cpus_per_trial: float = 1.0,
+    gpus_per_trial: float = 0.0,
+    address: str | None = None,
+    max_concurrent: int = 0,
+    verbose: int = 1,
+    echo: Any = print,
+) -> dict[str, Any]:
+    """Run the unfinished trials of ``plan`` into ``out`` and record the experiment.
+
+    Returns ``{"trials", "skipped", "ran", "errors", "wall_s"}`` (also in ``out/<experiment>.json``
+    next to the plan, versions and options).
+    """
+    if backend not in ("ray", "local"):
+        raise ValueError(f"backend must be 'ray' or 'local', got {backend!r}")
+    if not (isinstance(cpus_per_trial, int | float) and cpus_per_trial > 0):
+        raise ValueError(f"cpus-per-trial must be a number > 0, got {cpus_per_trial!r}")
+    if not (isinstance(gpus_per_trial, int | float) and gpus_per_trial >= 0):
+        raise ValueError(f"gpus-per-trial must be a number >= 0, got {gpus_per_trial!r}")
+    out = Path(out)
+    try:
+        (out / "trials").mkdir(parents=True, exist_ok=True)
+    except OSError as exc:
+        raise ValueError(f"cannot write the experiment directory {out}: {exc.strerror}") from None
+    pending = [s for s in plan.trials if not is_finished(s, trial_dir(out, s))]
+    skipped = len(plan.trials) - len(pending)
+    echo(f"{plan.experiment} ({plan.preset}): {len(plan.trials)} trials, {skipped} already finished, {len(pending)} to run")
+    start = time.perf_counter()
+    errors: list[str] = []
+    if pending:
+        if backend == "local":
+            errors = _run_local(pending, out, max(1, math.floor(cpus_per_trial)))
+        else:
+            name = f"{plan.experiment}-{time.strftime('%Y%m%d-%H%M%S')}"
+            errors = _run_tune(pending, out, name, cpus_per_trial, gpus_per_trial, address, max_concurrent, verbose)
+    wall = time.perf_counter() - start
+    record = _record(out, plan)
+    record["runs"].append({"started": time.strftime("%Y-%m-%dT%H:%M:%S"), "backend": backend, "ran": len(pending),
+                           "skipped": skipped, "errors": errors, "wall_s": round(wall, 1),
+                           "cpus_per_trial": cpus_per_trial, "gpus_per_trial": gpus_per_trial})  # fmt: skip
+    atomic_write_json(out / f"{plan.experiment}.json", record)
+    return {"trials": len(plan.trials), "skipped": skipped, "ran": len(pending), "errors": errors, "wall_s": wall}
+
+
+def _record(out: Path, plan: ExperimentPlan) -> dict[str, Any]:
+    import torch
+
+    path = out / f"{plan.experiment}.json"
+    runs: list[dict[str, Any]] = []
+    if path.is_file():
+        try:
+            previous = json.loads(path.read_text())
+            if previous.get("plan") == plan.to_dict():
+                runs = list(previous.get("runs", []))
+        except (json.JSONDecodeError, OSError):
+            runs = []
+    return {"plan": plan.to_dict(), "version": __version__, "torch": torch.__version__, "runs": runs}

@@ -1,0 +1,141 @@
+"""One trial of an experiment: train (or resume, or reuse) a run, then evaluate it at each team size.
+
+A trial directory holds::
+
+    spec.json          the TrialSpec it was last run for
+    run/               an ordinary run directory (``ehcama train``'s layout: config, logs,
+                       metrics, checkpoints, eval.json)
+    evals/n<N>.json    the policy evaluated on fresh episodes at N UAVs
+    result.json        the rows and the learning curve of every evaluation done so far
+
+Every file is written atomically and each step is skipped when its output exists, so a trial
+killed at any point continues from its last checkpoint (or its last finished evaluation) when
+it runs again, and a finished trial costs nothing.
+"""
+
+from __future__ import annotations
+
+import csv
+import json
+import time
+from dataclasses import replace
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+
+from ehcama.evaluation import METRICS, run_episodes
+from ehcama.experiments.plan import TrialSpec
+from ehcama.io import atomic_write_json
+from ehcama.train import EVAL_SEED_OFFSET, Trainer
+
+ROW_FIELDS: tuple[str, ...] = (
+    "method", "trained_uavs", "eval_uavs", "seed", *METRICS,
+    "train_episodes", "train_wall_s", "eval_episodes", "eval_wall_s",
+)  # fmt: skip
+"""Columns of a results CSV: one row per (method, trained N, evaluated N, seed)."""
+
+CURVE_FIELDS: tuple[str, ...] = ("method", "uavs", "seed", "episode", *METRICS)
+"""Columns of a learning-curve CSV: the periodic mean-action evaluations of a run."""
+
+
+def result_path(trial_dir: Path) -> Path:
+    return Path(trial_dir) / "result.json"
+
+
+def read_result(trial_dir: Path) -> dict[str, Any] | None:
+    """The result of a trial directory, or None when it has none (or an unreadable one)."""
+    path = result_path(trial_dir)
+    if not path.is_file():
+        return None
+    try:
+        data = json.loads(path.read_text())
+    except (json.JSONDecodeError, OSError):
+        return None
+    return data if isinstance(data, dict) and isinstance(data.get("rows"), list) else None
+
+
+def is_finished(spec: TrialSpec, trial_dir: Path) -> bool:
+    """True when the trial directory already holds every evaluation ``spec`` asks for."""
+    result = read_result(trial_dir)
+    if result is None:
+        return False
+    done = {(int(r["eval_uavs"]), int(r["eval_episodes"])) for r in result["rows"]}
+    return all((n, e) in done for n, e in zip(spec.evals, spec.eval_episodes, strict=True))
+
+
+def _train(spec: TrialSpec, run_dir: Path) -> dict[str, Any]:
+    """Train the run, resume it from its last checkpoint, or reuse it when it is finished."""
+    if (run_dir / "eval.json").is_file():
+        return json.loads((run_dir / "eval.json").read_text())
+    cfg = spec.train_config()
+    resume = (run_dir / "config.json").is_file()
+    return Trainer(cfg, run_dir, progress=False).train(resume=resume)
+
+
+def _curve(spec: TrialSpec, run_dir: Path) -> list[dict[str, Any]]:
+    path = run_dir / "eval.csv"
+    if not path.is_file():
+        return []
+    with open(path, newline="") as handle:
+        rows = [r for r in csv.DictReader(handle) if r["mode"] == "mean"]
+    return [{"method": spec.method, "uavs": spec.uavs, "seed": spec.seed, "episode": int(float(r["episode"])),
+             **{m: float(r[m]) for m in METRICS}} for r in rows]  # fmt: skip
+
+
+def _evaluate(spec: TrialSpec, run_dir: Path, uavs: int, episodes: int, device: torch.device) -> dict[str, Any]:
+    from ehcama.agent import load_controller
+
+    cfg, controller = load_controller(run_dir, deterministic=True, seed=spec.seed, device=device)
+    scenario = replace(cfg.env, num_uavs=uavs)
+    start = time.perf_counter()
+    # The same evaluation episodes as the run's own evaluations: every method at a seed sees the same
+    # PoI layouts and starts. At most 64 envs at a time, fewer at large N to bound the memory.
+    width = max(1, min(episodes, 64, 4096 // uavs))
+    per_episode = run_episodes(controller, scenario, episodes, seed=spec.seed + EVAL_SEED_OFFSET, num_envs=width, device=device)
+    return {"uavs": uavs, "episodes": episodes, "wall_s": round(time.perf_counter() - start, 2),
+            **{m: float(np.mean(per_episode[m])) for m in METRICS}}  # fmt: skip
+
+
+def execute_trial(spec: TrialSpec, trial_dir: Path, threads: int = 0) -> dict[str, Any]:
+    """Run what is missing of ``spec`` in ``trial_dir`` and return its result (also written to
+    ``result.json``): ``{"key", "rows": [ROW_FIELDS dicts], "curve": [CURVE_FIELDS dicts]}``."""
+    if threads:
+        torch.set_num_threads(threads)
+    trial_dir = Path(trial_dir)
+    (trial_dir / "evals").mkdir(parents=True, exist_ok=True)
+    atomic_write_json(trial_dir / "spec.json", spec.to_dict())
+    run_dir = trial_dir / "run"
+    trained = _train(spec, run_dir)
+    from ehcama.envs import resolve_device
+
+    device = resolve_device(spec.train_config().device)
+    rows = []
+    for uavs, episodes in zip(spec.evals, spec.eval_episodes, strict=True):
+        path = trial_dir / "evals" / f"n{uavs}.json"
+        ev = json.loads(path.read_text()) if path.is_file() else None
+        if ev is None or ev.get("episodes") != episodes:
+            ev = _evaluate(spec, run_dir, uavs, episodes, device)
+            atomic_write_json(path, ev)
+        rows.append({"method": spec.method, "trained_uavs": spec.uavs, "eval_uavs": uavs, "seed": spec.seed,
+                     **{m: ev[m] for m in METRICS}, "train_episodes": trained["train_episodes"],
+                     "train_wall_s": trained["train_wall_s"], "eval_episodes": episodes, "eval_wall_s": ev["wall_s"]})  # fmt: skip
+    previous = read_result(trial_dir)
+    if previous is not None:  # keep the evaluations an earlier experiment asked this trial for
+        asked = set(spec.evals)
+        rows += [r for r in previous["rows"] if int(r["eval_uavs"]) not in asked]
+    rows.sort(key=lambda r: int(r["eval_uavs"]))
+    result = {"key": spec.key, "rows": rows, "curve": _curve(spec, run_dir)}
+    atomic_write_json(result_path(trial_dir), result)
+    return result
+
+
+def store_result(trial_dir: Path, result: dict[str, Any]) -> None:
+    """Write a result that came back from a trial run elsewhere (a cluster node without shared
+    storage), unless this directory holds one that covers at least as many evaluations."""
+    existing = read_result(trial_dir)
+    if existing is not None and len(existing["rows"]) >= len(result["rows"]):
+        return
+    Path(trial_dir).mkdir(parents=True, exist_ok=True)
+    atomic_write_json(result_path(trial_dir), result)
