@@ -13,7 +13,14 @@ from pathlib import Path
 from typing import Any
 
 from ehcama.experiments.figures import draw
-from ehcama.experiments.plan import BUDGETS, DEFAULT_METHODS, EXPERIMENTS, ExperimentPlan, TrialSpec, make_plan
+from ehcama.experiments.plan import (
+    BUDGETS,
+    DEFAULT_METHODS,
+    EXPERIMENTS,
+    ExperimentPlan,
+    TrialSpec,
+    make_plan,
+)
 from ehcama.experiments.results import write_results
 from ehcama.experiments.runner import run_plan
 from ehcama.experiments.trial import execute_trial

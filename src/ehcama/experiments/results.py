@@ -15,7 +15,6 @@ from collections import defaultdict
 from pathlib import Path
 from typing import Any
 
-from ehcama.evaluation import METRICS
 from ehcama.experiments.plan import ExperimentPlan
 from ehcama.experiments.runner import trial_dir
 from ehcama.experiments.trial import CURVE_FIELDS, ROW_FIELDS, read_result
