@@ -1,0 +1,179 @@
+"""The experiments: plans, trials that skip and resume, result files, figures, and the real Ray path."""
+
+from __future__ import annotations
+
+import csv
+import json
+import shutil
+
+import pytest
+
+from ehcama.cli import main
+from ehcama.experiments import execute_trial, make_plan, run_experiment
+from ehcama.experiments.plan import BUDGETS, DEFAULT_METHODS
+from ehcama.experiments.runner import trial_dir
+from ehcama.experiments.trial import ROW_FIELDS, is_finished
+from ehcama.train import Trainer
+
+
+def read(path):
+    with open(path, newline="") as handle:
+        return list(csv.DictReader(handle))
+
+
+# ---------------------------------------------------------------- plans
+def test_plans_have_the_papers_grids():
+    scal = make_plan("scalability", "quick")
+    assert scal.methods == ("ehcama", "dhcama", "ddpg", "sac", "hama", "maddpg")
+    assert len(scal.trials) == 6 * 5 * len(BUDGETS["quick"].seeds)
+    assert {t.evals for t in scal.trials} == {(n,) for n in (10, 20, 30, 40, 50)}
+    transfer = make_plan("transfer", "quick")
+    sources = [t for t in transfer.trials if t.uavs == 20]
+    assert {t.method for t in sources} == set(DEFAULT_METHODS["transfer"])
+    assert all(t.evals == (10, 20, 30, 40, 50, 100, 200, 500, 1000) for t in sources)
+    big = dict(zip(sources[0].evals, sources[0].eval_episodes, strict=True))
+    assert big[1000] == BUDGETS["quick"].large_eval_episodes and big[20] == BUDGETS["quick"].eval_episodes
+    ablation = make_plan("ablation", "quick")
+    assert {t.uavs for t in ablation.trials} == {20} and len(ablation.trials) == 4 * 3
+
+
+def test_experiments_share_training_runs_by_key():
+    scal = {t.key for t in make_plan("scalability", "quick").trials}
+    transfer = {t.key for t in make_plan("transfer", "quick").trials}
+    ablation = {t.key for t in make_plan("ablation", "quick").trials}
+    assert transfer <= scal  # every run transfer needs is one of scalability's
+    assert len(ablation & scal) == 2 * 2  # EHCAMA and DHCAMA at N = 20, seeds 0 and 1
+    other = {t.key for t in make_plan("scalability", "quick", overrides={"lr": 3e-4}).trials}
+    assert not other & scal  # a different config is a different trial
+
+
+@pytest.mark.parametrize(
+    ("kwargs", "message"),
+    [
+        ({"experiment": "speed"}, "experiment must be one of scalability, transfer, ablation"),
+        ({"experiment": "scalability", "preset_name": "huge"}, "preset must be one of"),
+        ({"experiment": "scalability", "methods": ("ehcama", "ppo")}, "unknown method 'ppo'"),
+        ({"experiment": "transfer", "methods": ("ehcama", "maddpg")}, "maddpg has one network per UAV"),
+        ({"experiment": "scalability", "uavs": (10, -3)}, "uavs must be a non-empty list of integers >= 1"),
+        ({"experiment": "scalability", "seeds": (0, 0)}, "seeds lists a value twice"),
+        ({"experiment": "scalability", "overrides": {"nope": 1}}, "unknown TrainConfig field(s) nope"),
+    ],
+)
+def test_bad_plans_name_the_field(kwargs, message):
+    with pytest.raises(ValueError, match=message.replace("(", r"\(").replace(")", r"\)")):
+        make_plan(**kwargs)
+
+
+# ---------------------------------------------------------------- trials
+def smoke_spec(method="ehcama", experiment="transfer", **kw):
+    plan = make_plan(experiment, "smoke", methods=(method,), **kw)
+    return plan.trials[0]
+
+
+def test_a_trial_interrupted_after_a_checkpoint_resumes_to_the_same_result(tmp_path, monkeypatch):
+    spec = smoke_spec(uavs=(4,), large=(6,))
+    full = execute_trial(spec, tmp_path / "full")
+    original = Trainer.checkpoint
+    calls = []
+
+    def checkpoint_then_die(self):
+        original(self)
+        calls.append(1)
+        if len(calls) == 2:
+            raise KeyboardInterrupt
+
+    monkeypatch.setattr(Trainer, "checkpoint", checkpoint_then_die)
+    with pytest.raises(KeyboardInterrupt):
+        execute_trial(spec, tmp_path / "part")
+    monkeypatch.setattr(Trainer, "checkpoint", original)
+    assert not is_finished(spec, tmp_path / "part")
+    part = execute_trial(spec, tmp_path / "part")
+    assert part["rows"] == [{**r, "train_wall_s": p["train_wall_s"], "eval_wall_s": p["eval_wall_s"]}
+                            for r, p in zip(full["rows"], part["rows"], strict=True)]  # fmt: skip
+    assert part["curve"] == full["curve"]
+
+
+def test_a_finished_trial_only_runs_the_evaluations_it_lacks(tmp_path, monkeypatch):
+    first = smoke_spec(experiment="scalability", uavs=(4,))
+    execute_trial(first, tmp_path / "t")
+    assert is_finished(first, tmp_path / "t")
+    wider = smoke_spec(uavs=(4,), large=(6, 12))
+    assert wider.key == first.key and not is_finished(wider, tmp_path / "t")
+    monkeypatch.setattr(Trainer, "train", lambda *a, **k: pytest.fail("a finished run was trained again"))
+    result = execute_trial(wider, tmp_path / "t")
+    assert [r["eval_uavs"] for r in result["rows"]] == [4, 6, 12]
+    assert is_finished(wider, tmp_path / "t") and is_finished(first, tmp_path / "t")
+
+
+def test_local_backend_writes_the_result_files_and_skips_finished_trials(tmp_path):
+    plan = make_plan("scalability", "smoke", methods=("sac", "ddpg"), uavs=(4,), seeds=(0, 1))
+    summary = run_experiment(plan, tmp_path, backend="local", echo=lambda *_: None)
+    assert summary["ran"] == 4 and not summary["errors"] and not summary["results"]["missing"]
+    rows = read(tmp_path / "scalability.csv")
+    assert list(rows[0]) == list(ROW_FIELDS) and len(rows) == 4
+    assert {(r["method"], r["seed"]) for r in rows} == {("sac", "0"), ("sac", "1"), ("ddpg", "0"), ("ddpg", "1")}
+    md = (tmp_path / "scalability.md").read_text()
+    assert "| sac | 4 | 4 | 2 |" in md and "95% bootstrap interval over seeds" in md
+    again = run_experiment(plan, tmp_path, backend="local", echo=lambda *_: None)
+    assert again["ran"] == 0 and again["skipped"] == 4
+    assert read(tmp_path / "scalability.csv") == rows
+    record = json.loads((tmp_path / "scalability.json").read_text())
+    assert [r["ran"] for r in record["runs"]] == [4, 0]
+
+
+# ---------------------------------------------------------------- the real Ray path, the CLI and the figures
+@pytest.mark.slow
+def test_smoke_experiments_through_ray_share_runs_and_redraw_from_files(tmp_path, capsys):
+    pytest.importorskip("ray")
+    out = tmp_path / "exp"
+    common = ["--preset", "smoke", "--out", str(out), "--seeds", "0"]
+    assert main(["experiment", "scalability", "--methods", "ehcama,maddpg", "--uavs", "4,6", *common]) == 0
+    assert "4 to run" in capsys.readouterr().out
+    assert main(["experiment", "transfer", "--methods", "ehcama", "--uavs", "4,6", "--large", "12", *common]) == 0
+    assert "2 trials, 1 already finished, 1 to run" in capsys.readouterr().out  # N = 6 reused; N = 4 gains evaluations
+    rows = read(out / "transfer.csv")
+    assert {(r["trained_uavs"], r["eval_uavs"]) for r in rows} == {("4", "4"), ("4", "6"), ("4", "12"), ("6", "6")}
+    assert main(["experiment", "ablation", "--methods", "ehcama,variant-b", "--transfer-from", "4", "--preset", "smoke",
+                 "--out", str(out), "--seeds", "0,1"]) == 0  # fmt: skip
+    assert "4 trials, 1 already finished, 3 to run" in capsys.readouterr().out
+    curves = read(out / "ablation_curves.csv")
+    assert {r["method"] for r in curves} == {"ehcama", "variant-b"} and len({r["episode"] for r in curves}) >= 2
+    assert main(["experiment", "scalability", "--methods", "ehcama,maddpg", "--uavs", "4,6", *common]) == 0
+    assert "4 trials, 4 already finished, 0 to run" in capsys.readouterr().out
+    # The figures come from the result files alone.
+    copy = tmp_path / "copy"
+    copy.mkdir()
+    for name in ("scalability.csv", "transfer.csv", "ablation_curves.csv"):
+        shutil.copy(out / name, copy / name)
+    assert main(["plot", str(copy)]) == 0
+    assert sorted(p.name for p in copy.glob("*.png")) == ["ablation.png", "scalability.png", "transfer.png"]
+
+
+@pytest.mark.parametrize(
+    ("args", "message"),
+    [
+        (["experiment", "speed"], "experiment must be one of scalability, transfer, ablation"),
+        (["experiment", "scalability", "--uavs", "10,x"], "--uavs must be a comma-separated list of integers"),
+        (["experiment", "transfer", "--methods", "maddpg"], "maddpg has one network per UAV"),
+        (["experiment", "scalability", "--backend", "slurm"], "backend must be 'ray' or 'local'"),
+        (["experiment", "scalability", "--cpus-per-trial", "0"], "cpus-per-trial must be a number > 0"),
+        (["experiment", "scalability", "--set", "episodes=0"], "TrainConfig.episodes must be an integer >= 1"),
+        (["plot", "no/such/dir"], "is not a directory"),
+    ],
+)
+def test_bad_experiment_input_is_one_line(args, message, capsys, tmp_path, monkeypatch):
+    monkeypatch.chdir(tmp_path)
+    assert main(args) == 2
+    err = capsys.readouterr().err
+    assert err.startswith("ehcama: error: ") and message in err and err.count("\n") == 1
+    assert not (tmp_path / "results").exists()  # nothing written for a rejected command
+
+
+def test_plot_of_a_directory_without_results_says_so(tmp_path, capsys):
+    assert main(["plot", str(tmp_path)]) == 2
+    assert "holds no experiment results" in capsys.readouterr().err
+
+
+def test_trial_directories_are_named_by_key(tmp_path):
+    spec = smoke_spec(experiment="scalability", uavs=(4,))
+    assert trial_dir(tmp_path, spec) == tmp_path / "trials" / spec.key
