@@ -4,7 +4,11 @@ For each (num_envs, N) the step runs with random actions and observation graphs 
 floor is the time of the two pairwise distance computations of the same sizes (UAV-UAV and
 UAV-PoI), the least any step that builds the graphs must do. Figures are medians of repeats.
 
-    python benchmarks/env_throughput.py [--device cpu|cuda|auto] [--repeats 7]
+With ``--compile both`` (the default) every size is measured twice in the same run: the eager
+step and the ``torch.compile``-d step (``ReconEnv(compile=True)``; the one-off compile time is
+printed and excluded from the rate).
+
+    python benchmarks/env_throughput.py [--device cpu|cuda|auto] [--repeats 7] [--compile no|yes|both]
 """
 
 from __future__ import annotations
@@ -43,36 +47,43 @@ def main() -> None:
     parser.add_argument("--device", default="cpu")
     parser.add_argument("--repeats", type=int, default=7)
     parser.add_argument("--obs-mode", default="graph", choices=["graph", "flat", "both"])
+    parser.add_argument("--compile", default="both", choices=["no", "yes", "both"])
     args = parser.parse_args()
     device = resolve_device(args.device)
+    modes = {"no": (False,), "yes": (True,), "both": (False, True)}[args.compile]
     print(f"device {device}, torch {torch.__version__}, threads {torch.get_num_threads()}, obs {args.obs_mode}")
-    print(f"{'envs':>6} {'N':>5} {'env-steps/s':>13} {'UAV-steps/s':>13} {'step ms':>9} {'floor ms':>9} {'step/floor':>11}")
-    for num_envs in (1, 64, 1024):
-        for num_uavs in (20, 100):
-            cfg = ReconConfig(num_uavs=num_uavs)
-            env = ReconEnv(cfg, num_envs=num_envs, device=device, seed=0, obs_mode=args.obs_mode)
-            env.reset()
-            gen = torch.Generator(device=device).manual_seed(0)
-            actions = [torch.rand(num_envs, num_uavs, 2, generator=gen, device=device) * 2 - 1 for _ in range(8)]
-            i = [0]
+    print(f"{'envs':>6} {'N':>5} {'step':>9} {'env-steps/s':>13} {'UAV-steps/s':>13} {'step ms':>9} {'floor ms':>9} "
+          f"{'step/floor':>11} {'compile s':>10}")
+    for num_envs, num_uavs, compiled in ((b, n, c) for b in (1, 64, 1024) for n in (20, 100) for c in modes):
+        cfg = ReconConfig(num_uavs=num_uavs)
+        env = ReconEnv(cfg, num_envs=num_envs, device=device, seed=0, obs_mode=args.obs_mode, compile=compiled)
+        env.reset()
+        gen = torch.Generator(device=device).manual_seed(0)
+        actions = [torch.rand(num_envs, num_uavs, 2, generator=gen, device=device) * 2 - 1 for _ in range(8)]
+        i = [0]
 
-            def step(env=env, actions=actions, i=i) -> None:
-                env.step(actions[i[0] % 8])
-                i[0] += 1
+        def step(env=env, actions=actions, i=i) -> None:
+            env.step(actions[i[0] % 8])
+            i[0] += 1
 
-            steps = max(5, min(200, 20000 // (num_envs * max(1, num_uavs // 20))))
-            t_step = median_time(step, steps, args.repeats, device)
-            pos, pois = env.uav_pos, env.poi_pos
+        steps = max(5, min(200, 20000 // (num_envs * max(1, num_uavs // 20))))
+        t0 = time.perf_counter()
+        step()  # the compile, when there is one
+        _sync(device)
+        t_compile = time.perf_counter() - t0 if compiled else 0.0
+        t_step = median_time(step, steps, args.repeats, device)
+        pos, pois = env.uav_pos, env.poi_pos
 
-            def floor(pos=pos, pois=pois) -> None:
-                pairwise_sq_dist(pos, pos)
-                pairwise_sq_dist(pos, pois)
+        def floor(pos=pos, pois=pois) -> None:
+            pairwise_sq_dist(pos, pos)
+            pairwise_sq_dist(pos, pois)
 
-            t_floor = median_time(floor, steps, args.repeats, device)
-            print(
-                f"{num_envs:>6} {num_uavs:>5} {num_envs / t_step:>13,.0f} {num_envs * num_uavs / t_step:>13,.0f} "
-                f"{t_step * 1e3:>9.3f} {t_floor * 1e3:>9.3f} {t_step / t_floor:>11.1f}"
-            )
+        t_floor = median_time(floor, steps, args.repeats, device)
+        print(
+            f"{num_envs:>6} {num_uavs:>5} {'compiled' if compiled else 'eager':>9} {num_envs / t_step:>13,.0f} "
+            f"{num_envs * num_uavs / t_step:>13,.0f} {t_step * 1e3:>9.3f} {t_floor * 1e3:>9.3f} {t_step / t_floor:>11.1f} "
+            f"{t_compile:>10.1f}"
+        )
 
 
 if __name__ == "__main__":

@@ -112,6 +112,8 @@ class ReconEnv:
         seed: seed of the environment's own random generator (positions of UAVs and PoIs).
         obs_mode: "graph" (graph form only), "flat" (adds the flat vector) or "both"; the graph
             fields are always present since the flat vector is derived from the same distances.
+        compile: run the step's arithmetic through ``torch.compile`` (same results up to float
+            rounding; a one-off compile of tens of seconds, then a faster step).
 
     Observations are :class:`ReconObs`. ``step`` returns ``(obs, reward, done, info)``; when
     ``done`` (at the horizon, for every env in lockstep unless reset by index), ``info["episode"]``
@@ -128,6 +130,7 @@ class ReconEnv:
         device: str | torch.device = "cpu",
         seed: int | None = None,
         obs_mode: ObsMode = "graph",
+        compile: bool = False,
     ) -> None:
         self.config = config if config is not None else ReconConfig()
         if not isinstance(self.config, ReconConfig):
@@ -136,8 +139,14 @@ class ReconEnv:
             raise ValueError(f"num_envs must be an integer >= 1, got {num_envs!r}")
         if obs_mode not in _OBS_MODES:
             raise ValueError(f"obs_mode must be one of {', '.join(map(repr, _OBS_MODES))}, got {obs_mode!r}")
+        if not isinstance(compile, bool):
+            raise ValueError(f"compile must be true or false, got {compile!r}")
         self.num_envs = num_envs
         self.device = resolve_device(device)
+        self.compiled = compile
+        # torch.compile (inductor) fuses the step; it needs a C++ compiler on the CPU (Triton on
+        # CUDA) and compiles once per (num_envs, N, obs_mode) on the first step.
+        self._transition = torch.compile(self._transition_eager, dynamic=False) if compile else self._transition_eager
         self.obs_mode: ObsMode = obs_mode
         self.generator = torch.Generator(device=self.device)
         self._seed(seed)
@@ -230,7 +239,7 @@ class ReconEnv:
         self._reset_where(mask_t)
         if state is not None:
             self._apply_state(state, mask_t)
-        self._obs = self._observe_and_score(compute_reward=False)[0]
+        self._obs = self._observe_now()
         return self._obs
 
     def _apply_state(self, state: dict[str, Any], mask: Tensor) -> None:
@@ -286,27 +295,13 @@ class ReconEnv:
             raise RuntimeError("call reset() before step()")
         c = self.config
         a = self._check_actions(actions)
-        vel = torch.add(self.uav_vel, a, alpha=c.acc)
-        speed = vel.norm(dim=-1, keepdim=True)
-        vel = vel * (c.v_max / speed).clamp_(max=1.0)  # speed 0 gives inf, clamped to 1
-        speed = speed.squeeze(-1).clamp_(max=c.v_max)
-        pos = self.uav_pos + vel
-        out_axis = (pos < 0) | (pos > c.area)
-        penalty = out_axis.any(-1)
-        if c.boundary == "clip":
-            pos = pos.clamp(0.0, c.area)
-            vel = torch.where(out_axis, torch.zeros_like(vel), vel)
+        sums = (self.poi_cover_time, self.coverage_sum, self.energy_sum, self.return_sum)
+        pos, vel, energy, penalty, fields, cover, reward, sums = self._transition(self.uav_pos, self.uav_vel, self.poi_pos, a, self._poi_obs(), sums)
         self.uav_pos, self.uav_vel = pos, vel
-        energy = speed.mul_(c.e_move / c.v_max).add_(c.e_hover)
-
-        obs, info = self._observe_and_score(compute_reward=True, energy=energy, penalty=penalty)
-        assert info is not None
+        self.poi_cover_time, self.coverage_sum, self.energy_sum, self.return_sum = sums
+        obs = ReconObs(*fields)
+        info = StepInfo(cover=cover, energy=energy, penalty=penalty, reward=reward)
         self.t = self.t + 1
-        covered = info.cover.any(1).float()  # (B, n)
-        self.poi_cover_time = self.poi_cover_time + covered
-        self.coverage_sum = self.coverage_sum + covered.mean(-1)
-        self.energy_sum = self.energy_sum + energy.mean(-1)
-        self.return_sum = self.return_sum + info.reward.mean(-1)
         done = self.t >= c.horizon
 
         out: dict[str, Any] = {"energy": energy, "penalty": penalty, "cover": info.cover}
@@ -321,39 +316,52 @@ class ReconEnv:
             out["final_obs"] = obs
             out["done_mask"] = done
             self._reset_where(done)
-            fresh = self._observe_and_score(compute_reward=False)[0]
+            fresh = self._observe_now()
             obs = fresh.where(done, obs)
         self._obs = obs
         return obs, info.reward, done, out
 
     # ------------------------------------------------------------------ graphs and reward
-    def _observe_and_score(
-        self,
-        compute_reward: bool,
-        energy: Tensor | None = None,
-        penalty: Tensor | None = None,
-    ) -> tuple[ReconObs, StepInfo | None]:
+    def _observe_now(self) -> ReconObs:
+        """The observation of the current state (resets and restores)."""
+        return ReconObs(*self._observe(self.uav_pos, self.uav_vel, self.poi_pos, self._poi_obs())[0])
+
+    def _kinematics(self, uav_pos: Tensor, uav_vel: Tensor, a: Tensor) -> tuple[Tensor, Tensor, Tensor, Tensor]:
+        """New positions and velocities, energy and out-of-area flags of actions ``a``."""
+        c = self.config
+        vel = torch.add(uav_vel, a, alpha=c.acc)
+        speed = vel.norm(dim=-1, keepdim=True)
+        vel = vel * (c.v_max / speed).clamp_(max=1.0)  # speed 0 gives inf, clamped to 1
+        speed = speed.squeeze(-1).clamp_(max=c.v_max)
+        pos = uav_pos + vel
+        out_axis = (pos < 0) | (pos > c.area)
+        penalty = out_axis.any(-1)
+        if c.boundary == "clip":
+            pos = pos.clamp(0.0, c.area)
+            vel = torch.where(out_axis, torch.zeros_like(vel), vel)
+        energy = speed.mul_(c.e_move / c.v_max).add_(c.e_hover)
+        return pos, vel, energy, penalty
+
+    def _observe(self, uav_pos: Tensor, uav_vel: Tensor, poi_pos: Tensor, poi_obs: Tensor) -> tuple[tuple, Tensor]:
+        """The fields of :class:`ReconObs` at these positions, and the squared distances to every
+        entity ``(B, N, N + n)``."""
         c = self.config
         N = c.num_uavs
         # One distance computation to every entity (UAVs then PoIs) instead of two: the step is
         # bound by per-operator overhead at small batches. The diagonal is exactly 0, so every
         # UAV is its own neighbour in both graphs.
-        d_all = pairwise_sq_dist(self.uav_pos, torch.cat([self.uav_pos, self.poi_pos], dim=1))
+        d_all = pairwise_sq_dist(uav_pos, torch.cat([uav_pos, poi_pos], dim=1))
         d_uu, d_up = d_all[..., :N], d_all[..., N:]  # (B, N, N), (B, N, n)
         observed = d_all <= c.obs_range**2
         obs_uav, obs_poi = observed[..., :N], observed[..., N:]
         comm = d_uu <= c.comm_range**2
-        obs = ReconObs(
-            uav=torch.cat([self.uav_pos, self.uav_vel], dim=-1).mul_(self._state_scale),
-            poi=self._poi_obs(),
-            obs_uav=obs_uav,
-            obs_poi=obs_poi,
-            comm=comm,
-            flat=self._flat(d_uu, d_up, obs_uav & self._not_eye, obs_poi) if self.obs_mode != "graph" else None,
-        )
-        if not compute_reward:
-            return obs, None
-        assert energy is not None and penalty is not None
+        uav = torch.cat([uav_pos, uav_vel], dim=-1).mul_(self._state_scale)
+        flat = self._flat(uav_pos, uav_vel, poi_pos, d_uu, d_up, obs_uav & self._not_eye, obs_poi) if self.obs_mode != "graph" else None
+        return (uav, poi_obs, obs_uav, obs_poi, comm, flat), d_all
+
+    def _score(self, d_up: Tensor, comm: Tensor, energy: Tensor, penalty: Tensor) -> tuple[Tensor, Tensor]:
+        """Coverage ``(B, N, n)`` and the reward ``(B, N)`` of SPEC section 1."""
+        c = self.config
         cover = d_up <= c.recon_range**2  # (B, N, n)
         same = same_component(comm) if c.share_scope == "group" else comm
         # Counting in float32 (exact for these integer counts) avoids the bool -> int64 copies
@@ -369,7 +377,21 @@ class ReconEnv:
         # n_shared > 0 implies N_share > 0; n_shared == 0 gives 0 either way
         r_shared = n_shared / n_share.clamp_min(1.0)
         reward = (c.eta1 * r_indv + c.eta2 * r_shared) / energy - penalty.float()
-        return obs, StepInfo(cover=cover, energy=energy, penalty=penalty, reward=reward)
+        return cover, reward
+
+    def _transition_eager(self, uav_pos: Tensor, uav_vel: Tensor, poi_pos: Tensor, a: Tensor, poi_obs: Tensor,
+                          sums: tuple[Tensor, Tensor, Tensor, Tensor]) -> tuple:  # fmt: skip
+        """One timeslot as a pure function of tensors: kinematics, graphs, coverage, reward and the
+        episode sums. ``compile=True`` runs it through ``torch.compile``, which fuses its
+        element-wise work into a few loops (the step is memory-bound: each unfused operator
+        writes and reads a ``(B, N, N + n)`` temporary)."""
+        pos, vel, energy, penalty = self._kinematics(uav_pos, uav_vel, a)
+        fields, d_all = self._observe(pos, vel, poi_pos, poi_obs)
+        cover, reward = self._score(d_all[..., self.config.num_uavs :], fields[4], energy, penalty)
+        cover_time, coverage_sum, energy_sum, return_sum = sums
+        covered = cover.any(1).float()  # (B, n)
+        sums = (cover_time + covered, coverage_sum + covered.mean(-1), energy_sum + energy.mean(-1), return_sum + reward.mean(-1))
+        return pos, vel, energy, penalty, fields, cover, reward, sums
 
     def _poi_obs(self) -> Tensor:
         """PoI local states; PoIs are static within an episode, so this is cached per tensor
@@ -385,14 +407,14 @@ class ReconEnv:
         p0 = u0 + 5 * c.flat_uavs
         return {"own": (0, 4), "uavs": (u0, p0), "pois": (p0, p0 + 3 * c.flat_pois)}
 
-    def _flat(self, d_uu: Tensor, d_up: Tensor, obs_others: Tensor, obs_poi: Tensor) -> Tensor:
+    def _flat(self, uav_pos: Tensor, uav_vel: Tensor, poi_pos: Tensor, d_uu: Tensor, d_up: Tensor, obs_others: Tensor, obs_poi: Tensor) -> Tensor:
         """Flat vector ``(B, N, F)``: own state (pos / area, vel / v_max); then up to
         ``flat_uavs`` observed UAVs nearest first as (present, rel pos / obs_range,
         vel / v_max); then up to ``flat_pois`` observed PoIs as (present, rel pos / obs_range);
         absent slots are zeros."""
         c = self.config
         B, N = self.num_envs, c.num_uavs
-        own = torch.cat([self.uav_pos / c.area, self.uav_vel / c.v_max], dim=-1)
+        own = torch.cat([uav_pos / c.area, uav_vel / c.v_max], dim=-1)
         parts = [own]
 
         def nearest(dist: Tensor, visible: Tensor, k: int, pos: Tensor, extra: Tensor | None) -> Tensor:
@@ -405,7 +427,7 @@ class ReconEnv:
             present = torch.isfinite(d_sorted).unsqueeze(-1)
             idx = order.unsqueeze(-1).expand(B, N, k_eff, 2)
             other = torch.gather(pos.unsqueeze(1).expand(B, N, M, 2), 2, idx)
-            rel = (other - self.uav_pos.unsqueeze(2)) / c.obs_range
+            rel = (other - uav_pos.unsqueeze(2)) / c.obs_range
             feats = [present.float(), rel]
             if extra is not None:
                 feats.append(torch.gather(extra.unsqueeze(1).expand(B, N, M, 2), 2, idx))
@@ -415,9 +437,9 @@ class ReconEnv:
             return slot.reshape(B, N, -1)
 
         if c.flat_uavs:
-            parts.append(nearest(d_uu, obs_others, c.flat_uavs, self.uav_pos, self.uav_vel / c.v_max))
+            parts.append(nearest(d_uu, obs_others, c.flat_uavs, uav_pos, uav_vel / c.v_max))
         if c.flat_pois:
-            parts.append(nearest(d_up, obs_poi, c.flat_pois, self.poi_pos, None))
+            parts.append(nearest(d_up, obs_poi, c.flat_pois, poi_pos, None))
         return torch.cat(parts, dim=-1)
 
     # ------------------------------------------------------------------ helpers
@@ -446,7 +468,7 @@ class ReconEnv:
                 raise ValueError(f"ReconEnv state {name!r} must have shape {tuple(current.shape)}, got {got}")
             setattr(self, name, value.to(device=self.device, dtype=current.dtype).clone())
         self.generator.set_state(state["generator"].cpu())
-        self._obs = self._observe_and_score(compute_reward=False)[0]
+        self._obs = self._observe_now()
 
     def state(self) -> dict[str, Tensor]:
         """A copy of the physical state, in the format ``reset(state=...)`` accepts."""

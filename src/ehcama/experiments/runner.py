@@ -36,6 +36,8 @@ def _tune_trial(config: dict[str, Any], specs: dict[str, dict[str, Any]]) -> Non
     with its whole result."""
     from ray import tune
 
+    if not config["gpus"]:  # a trial granted no GPU must not take one ("auto" would find it)
+        os.environ["CUDA_VISIBLE_DEVICES"] = ""
     spec = TrialSpec.from_dict(specs[config["trial"]])
     result = execute_trial(spec, trial_dir(Path(config["out"]), spec), threads=config["threads"])
     main = next((r for r in result["rows"] if int(r["eval_uavs"]) == spec.uavs), result["rows"][0])
@@ -71,7 +73,8 @@ def _run_tune(pending: list[TrialSpec], out: Path, name: str, cpus: float, gpus:
     trainable = tune.with_resources(tune.with_parameters(_tune_trial, specs=specs), {"cpu": cpus, "gpu": gpus})
     tuner = tune.Tuner(
         trainable,
-        param_space={"trial": tune.grid_search(list(specs)), "out": str(out.resolve()), "threads": threads},
+        param_space={"trial": tune.grid_search(list(specs)), "out": str(out.resolve()), "threads": threads,
+                     "gpus": gpus},
         tune_config=tune.TuneConfig(max_concurrent_trials=max_concurrent or None, trial_dirname_creator=lambda t: t.config["trial"]),
         run_config=tune.RunConfig(name=name, storage_path=str((out / "ray").resolve()), verbose=verbose,
                                   failure_config=tune.FailureConfig(max_failures=1)),
