@@ -6,9 +6,19 @@ from collections.abc import Callable
 from pathlib import Path
 
 import pytest
+import torch
 
 from ehcama.config import TrainConfig
 from ehcama.train import Trainer
+
+
+@pytest.fixture(autouse=True)
+def _restore_torch_threads():
+    """Each test starts with the process's thread count: a test (or a run with ``threads`` set)
+    that changes it must not change the numerics of the tests after it."""
+    threads = torch.get_num_threads()
+    yield
+    torch.set_num_threads(threads)
 
 
 class Interrupted(Exception):

@@ -15,6 +15,7 @@ from pathlib import Path
 import pytest
 import torch
 
+from ehcama.algos import METHODS
 from ehcama.cli import main
 from ehcama.config import preset
 from ehcama.errors import NonFiniteError
@@ -340,3 +341,16 @@ def test_a_good_config_file_is_applied(tmp_path, capsys):
     assert code == 0, err
     saved = json.loads((tmp_path / "run" / "config.json").read_text())["config"]
     assert saved["episodes"] == 4 and saved["env"]["num_pois"] == 30
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("method", sorted(METHODS))
+def test_the_same_seed_gives_the_same_run_in_another_process(tmp_path, capsys, method):
+    args = ["train", "--method", method, *SMOKE_ARGS, "--episodes", "8", "--seed", "3"]
+    here, there = tmp_path / "here", tmp_path / "there"
+    assert main([*args, "--out", str(here)]) == 0
+    capsys.readouterr()
+    proc = subprocess.run([sys.executable, "-m", "ehcama.cli", *args, "--out", str(there)], capture_output=True, text=True, timeout=300)
+    assert proc.returncode == 0, proc.stderr[-500:]
+    assert results(there) == results(here)
+    assert rows(there / "metrics.csv") == rows(here / "metrics.csv")

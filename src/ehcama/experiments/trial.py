@@ -100,10 +100,20 @@ def _evaluate(spec: TrialSpec, run_dir: Path, uavs: int, episodes: int, device: 
 
 def execute_trial(spec: TrialSpec, trial_dir: Path, threads: int = 0) -> dict[str, Any]:
     """Run what is missing of ``spec`` in ``trial_dir`` and return its result (also written to
-    ``result.json``): ``{"key", "rows": [ROW_FIELDS dicts], "curve": [CURVE_FIELDS dicts]}``."""
+    ``result.json``): ``{"key", "rows": [ROW_FIELDS dicts], "curve": [CURVE_FIELDS dicts]}``.
+
+    ``threads`` (0: leave as is) sets torch's intra-op threads for the trial and restores them
+    after, so that a trial run in the caller's process leaves its numerics unchanged."""
+    previous = torch.get_num_threads()
     if threads:
         torch.set_num_threads(threads)
-    trial_dir = Path(trial_dir)
+    try:
+        return _execute(spec, Path(trial_dir))
+    finally:
+        torch.set_num_threads(previous)
+
+
+def _execute(spec: TrialSpec, trial_dir: Path) -> dict[str, Any]:
     (trial_dir / "evals").mkdir(parents=True, exist_ok=True)
     atomic_write_json(trial_dir / "spec.json", spec.to_dict())
     run_dir = trial_dir / "run"
