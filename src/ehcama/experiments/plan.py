@@ -22,7 +22,7 @@ from __future__ import annotations
 
 import hashlib
 import json
-from dataclasses import dataclass, field, replace
+from dataclasses import dataclass, field
 from typing import Any
 
 from ehcama.algos import METHODS, get_method
@@ -199,6 +199,3 @@ def make_plan(
                 trials += [spec(method, n, seed, (n,)) for n in uavs]
     return ExperimentPlan(experiment, preset_name, methods, uavs, large, seeds, source, tuple(trials))
 
-
-def with_evals(spec: TrialSpec, evals: tuple[int, ...], episodes: tuple[int, ...]) -> TrialSpec:
-    return replace(spec, evals=evals, eval_episodes=episodes)
