@@ -33,6 +33,9 @@ def test_plans_have_the_papers_grids():
     assert all(t.evals == (10, 20, 30, 40, 50, 100, 200, 500, 1000) for t in sources)
     big = dict(zip(sources[0].evals, sources[0].eval_episodes, strict=True))
     assert big[1000] == BUDGETS["quick"].large_eval_episodes and big[20] == BUDGETS["quick"].eval_episodes
+    native = [t for t in transfer.trials if t.uavs != 20]
+    assert {t.seed for t in native} == {0} and len(native) == 3 * 4  # quick: the reference runs use one seed
+    assert {t.seed for t in make_plan("transfer", "paper").trials if t.uavs != 20} == set(BUDGETS["paper"].seeds)
     ablation = make_plan("ablation", "quick")
     assert {t.uavs for t in ablation.trials} == {20} and len(ablation.trials) == 4 * 3
 

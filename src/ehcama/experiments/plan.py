@@ -13,7 +13,8 @@ that the whole scalability grid fits a 2-core CPU):
   episodes per point (1K at the large teams); GPU or cluster scale.
 - ``quick``: the ``quick`` training preset at 120 training episodes per run (1K warm-up
   timeslots, the paper's value), 2 seeds (3 for the ablation), 32 evaluation episodes per point
-  (8 at the large teams).
+  (8 at the large teams); in transfer, the reference runs trained at each other N use the first
+  seed only (the transferred policies use both), so that transfer alone fits its time.
 - ``smoke``: the ``smoke`` training preset, N in {4, 6}, transfer to 12, one seed (two for the
   ablation band); seconds per trial, for tests.
 """
@@ -54,6 +55,9 @@ class Budget:
     large_eval_episodes: int
     overrides: dict[str, Any] = field(default_factory=dict)
     """TrainConfig fields replaced in the training preset of the same name."""
+    native_seeds: int | None = None
+    """transfer: how many of the seeds (the first ones) the runs trained at each other N use,
+    the reference lines next to the transferred policies (None: all of them)."""
 
 
 BUDGETS: dict[str, Budget] = {
@@ -67,6 +71,7 @@ BUDGETS: dict[str, Budget] = {
         large=(100, 200, 500, 1000), transfer_from=20, eval_episodes=32, large_eval_episodes=8,
         overrides={"episodes": 120, "warmup_timeslots": 1_000, "eval_every": 20, "eval_episodes": 16,
                    "final_eval_episodes": 16, "checkpoint_every": 40, "gif": False},
+        native_seeds=1,
     ),
     "smoke": Budget(
         seeds=(0,), ablation_seeds=(0, 1), uavs=(4, 6), large=(12,), transfer_from=4,
@@ -189,12 +194,14 @@ def make_plan(
         return TrialSpec(method, n, seed, cfg.to_dict(), evals, episodes)
 
     trials: list[TrialSpec] = []
+    native = seeds[: budget.native_seeds] if budget.native_seeds else seeds
     for method in methods:
         for seed in seeds:
             if experiment == "transfer":
                 targets = tuple(dict.fromkeys((*uavs, *large)))
                 trials.append(spec(method, source, seed, targets))
-                trials += [spec(method, n, seed, (n,)) for n in uavs if n != source]
+                if seed in native:
+                    trials += [spec(method, n, seed, (n,)) for n in uavs if n != source]
             else:
                 trials += [spec(method, n, seed, (n,)) for n in uavs]
     return ExperimentPlan(experiment, preset_name, methods, uavs, large, seeds, source, tuple(trials))
