@@ -145,6 +145,29 @@ def test_critic_sees_an_observed_neighbours_action_exactly_when_the_spec_says(me
     assert not torch.allclose(q_neighbour[:, 0, 1], q[:, 0, 1])  # positive control: its own action
 
 
+@pytest.mark.parametrize("relative", [True, False])
+def test_hama_critic_sees_its_own_action_only_through_its_action_input(relative):
+    """The encoder gives each UAV's action to its observers, not to itself: otherwise the critic
+    can read its own action from the (detached) encoder copy and the actor gets no gradient."""
+    _, learner, obs, hidden = learner_and_obs("hama", num_envs=1)
+    critic = learner.critics[0]
+    critic.encoder.relative = relative
+    n = obs.num_uavs
+    seen = torch.ones(1, n, n, dtype=torch.bool)  # everyone observes everyone
+    obs = replace(obs, obs_uav=seen)
+    action = torch.rand(1, n, 2, generator=torch.Generator().manual_seed(1)) * 2 - 1
+    extra = action.clone()
+    extra[0, 0] = -extra[0, 0]  # UAV 0's action as its observers see it
+    with torch.no_grad():
+        q = critic(obs, action, hidden["critic1"], action)[0]
+        q_moved = critic(obs, action, hidden["critic1"], extra)[0]
+    torch.testing.assert_close(q_moved[0, 0], q[0, 0])  # not through its own encoder input
+    assert not torch.allclose(q_moved[0, 1:], q[0, 1:])  # its observers do see it
+    own = action.clone().requires_grad_(True)
+    critic(obs, own, hidden["critic1"], action)[0][0, 0].backward()
+    assert own.grad[0, 0].abs().sum() > 0  # the actor's gradient path: the action input
+
+
 # ---------------------------------------------------------------------------- parts
 
 

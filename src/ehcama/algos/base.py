@@ -161,11 +161,11 @@ class Learner(nn.Module):
         Without action inputs to the encoder, the critic loss's ``features`` are reused
         (detached). A critic that sees the observed UAVs' actions (HAMA) re-encodes the
         observation with the current policy's actions of all UAVs, detached there: the gradient
-        flows into each UAV's own action through the critic's action encoder only (as in MADDPG,
-        where agent i's actor loss differentiates ``Q_i`` with respect to ``a_i`` only; a UAV's
-        own action also sits, detached, in its own local state in the encoder, since the
-        diagonal of ``A^O`` is True). Without the detach, every UAV's action would be pushed
-        to raise its observers' Q-values as well.
+        flows into each UAV's own action through the critic's action encoder, the only way its
+        own action enters its critic (the encoder gives the observed UAVs' actions to their
+        observers, not to themselves: see :class:`~ehcama.nn.GraphEncoder`), as in MADDPG, where
+        agent i's actor loss differentiates ``Q_i`` with respect to ``a_i`` only. Without the
+        detach, every UAV's action would be pushed to raise its observers' Q-values as well.
         """
         h = batch.hidden
         with frozen(self.critics):

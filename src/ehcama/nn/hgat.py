@@ -218,8 +218,9 @@ class GraphEncoder(nn.Module):
 
         Args:
             obs: Graph observation (``uav (B, N, 4)``, ``poi (B, n, 2)`` and the three masks).
-            uav_extra: Optional ``(B, N, k)`` features appended to every UAV's local state (seen
-                by its observers too), e.g. the UAVs' actions for a HAMA-style critic.
+            uav_extra: Optional ``(B, N, k)`` features of each UAV seen by the UAVs that observe
+                it, e.g. the UAVs' actions for a HAMA-style critic. They are not part of the
+                UAV's own state (zeros there), and a UAV is then not its own neighbour.
 
         Returns:
             ``(B, N, out_dim)`` per-UAV features.
@@ -232,14 +233,23 @@ class GraphEncoder(nn.Module):
         assert obs.poi.shape[-1] == self.poi_dim, (
             f"GraphEncoder: PoI features have size {obs.poi.shape[-1]}, expected {self.poi_dim}"
         )
-        e_uav = self.uav_encoder(uav)
+        obs_uav = obs.obs_uav
+        if uav_extra is None:
+            own = uav
+        else:
+            # A UAV's extra features (HAMA: its action) are for its observers only: its own
+            # state (the query) carries zeros there and it is not its own neighbour, so that a
+            # critic sees its own action only through its action input.
+            own = torch.cat([obs.uav, torch.zeros_like(uav_extra)], dim=-1)
+            obs_uav = obs_uav & ~torch.eye(obs_uav.shape[1], dtype=torch.bool, device=obs_uav.device)
+        e_uav = self.uav_encoder(own)
         if self.relative:
             assert self.neighbour_encoder is not None
             n = uav.shape[1]
             pos = obs.uav[..., :2]
             # Only the observed pairs are encoded (about 2 PoIs and 1.3 UAVs per UAV at the
             # paper's density): an edge list instead of dense (N x M) pairwise tensors.
-            b, i, j = edges_of(obs.obs_uav)
+            b, i, j = edges_of(obs_uav)
             rel = (pos[b, j] - pos[b, i]) * self.relative_scale
             near_uav = EdgeGroup(self.neighbour_encoder(torch.cat([rel, uav[b, j, 2:]], dim=-1)), b * n + i)
             b, i, j = edges_of(obs.obs_poi)
@@ -248,7 +258,8 @@ class GraphEncoder(nn.Module):
             observed = self.observe(e_uav, [near_uav, near_poi], [None, None])
         else:
             e_poi = self.poi_encoder(obs.poi)
-            observed = self.observe(e_uav, [e_uav, e_poi], [obs.obs_uav, obs.obs_poi])
+            e_near = e_uav if uav_extra is None else self.uav_encoder(uav)
+            observed = self.observe(e_uav, [e_near, e_poi], [obs_uav, obs.obs_poi])
         if self.communicate is None:
             return observed
         communicated = self.communicate(observed, [observed], [obs.comm])
