@@ -82,7 +82,14 @@ def _run_tune(pending: list[TrialSpec], out: Path, name: str, cpus: float, gpus:
     grid = tuner.fit()
     errors = []
     for result in grid:
-        spec = TrialSpec.from_dict(specs[result.config["trial"]])
+        # A trial that never started (the grid was interrupted) has no config: its directory,
+        # named by its key, still says which trial it is.
+        key = (result.config or {}).get("trial") or (Path(result.path).name if result.path else None)
+        if key not in specs:
+            continue
+        spec = TrialSpec.from_dict(specs[key])
+        if result.error is not None and "Could not fetch metrics" in str(result.error):
+            continue  # not started: it is reported as missing, not as failed
         if result.error is not None:
             text = str(result.error).strip().splitlines()
             errors.append(f"{spec.key}: {text[-1] if text else type(result.error).__name__}")
