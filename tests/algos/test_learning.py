@@ -2,10 +2,13 @@
 
 Parametrized over the registry, so a new method shows up here automatically. EHCAMA and
 Variant B have their own, stricter checks (tests/algos/test_maxent.py, tests/algos/test_a2c.py).
-A method without an established budget is skipped with that reason, visibly: HAMA and MADDPG
-do not yet beat their untrained selves within 320 episodes of this small scenario, and Variant A
-did in one run (-213.6 -> +160.1) but not in another (-213.6 -> -194.0), so its budget is not
-established either (see the closing notes of issue #4); no budget is chosen to force it.
+The runs use one torch thread, so that a check gives the same run on any machine and in any
+process (RL training is chaotic: a different thread count rounds differently and gives another
+run). Measured at these budgets (mean-action return, untrained -> trained, 6 UAVs): SAC
+-192.7 -> +117.3; DDPG -192.7 -> +18.7; DHCAMA -213.6 -> +78.0; HAMA -197.8 -> +431.0 (and
+-160.9 -> +352.3 with seed 1); Variant A -213.6 -> +211.0 (seeds 1 and 2: -135.9 -> +185.8,
+-210.3 -> +185.5); MADDPG -160.1 -> -56.8 (one network per UAV: each sees a sixth of
+the data a shared network sees, hence the longer budget; 640 episodes gave -120.5).
 """
 
 from __future__ import annotations
@@ -20,20 +23,19 @@ from ehcama.envs import ReconConfig
 from ehcama.train import Trainer
 
 DEDICATED = {"ehcama", "variant-b"}
-BUDGET = {"sac": 160, "ddpg": 320, "dhcama": 320}
+BUDGET = {"sac": 160, "ddpg": 320, "dhcama": 320, "hama": 320, "variant-a": 320, "maddpg": 1280}
 """Training episodes (6 UAVs, 8 envs, d = 32) after which the method must beat its untrained self."""
 
 
 @pytest.mark.slow
 @pytest.mark.parametrize("method", sorted(set(METHODS) - DEDICATED))
 def test_method_learns_beyond_its_untrained_self(tmp_path, method):
-    if method not in BUDGET:
-        pytest.skip(f"{method}: no learning budget established yet")
+    assert method in BUDGET, f"{method}: give the new method a learning budget in BUDGET"
     episodes = BUDGET[method]
     cfg = replace(
         preset("quick", method=method), device="cpu", env=ReconConfig(num_uavs=6), episodes=episodes, num_envs=8,
         hidden=32, batch_size=64, buffer_capacity=episodes * 100, updates_per_timeslot=0.1, warmup_timeslots=800,
-        eval_every=0, final_eval_episodes=32, gif=False,
+        eval_every=0, final_eval_episodes=32, gif=False, threads=1,
     )  # fmt: skip
     trainer = Trainer(cfg, tmp_path / "run", progress=False)
     before = trainer.evaluate(32, deterministic=True)["return"]["mean"]
