@@ -366,7 +366,10 @@ def main(argv: list[str] | None = None) -> int:
         click.echo(f"ehcama: training stopped: {exc}", err=True)
         return 3
     except KeyboardInterrupt:
-        click.echo("ehcama: interrupted; `ehcama train --resume DIR` continues from the last checkpoint", err=True)
+        if args and args[0] == "experiment":
+            click.echo("ehcama: interrupted; the same command continues: finished trials are kept, the others resume", err=True)
+        else:
+            click.echo("ehcama: interrupted; `ehcama train --resume DIR` continues from the last checkpoint", err=True)
         return 130
     return result if isinstance(result, int) else 0
 
