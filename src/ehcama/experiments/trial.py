@@ -91,8 +91,9 @@ def _evaluate(spec: TrialSpec, run_dir: Path, uavs: int, episodes: int, device: 
     scenario = replace(cfg.env, num_uavs=uavs)
     start = time.perf_counter()
     # The same evaluation episodes as the run's own evaluations: every method at a seed sees the same
-    # PoI layouts and starts. At most 64 envs at a time, fewer at large N to bound the memory.
-    width = max(1, min(episodes, 64, 4096 // uavs))
+    # PoI layouts and starts. At most 64 envs at a time, fewer at large N to bound the memory
+    # (a swarm that gathers makes the observation graph's edge list grow as N^2 per env).
+    width = max(1, min(episodes, 64, 2048 // uavs))
     per_episode = run_episodes(controller, scenario, episodes, seed=spec.seed + EVAL_SEED_OFFSET, num_envs=width, device=device)
     return {"uavs": uavs, "episodes": episodes, "wall_s": round(time.perf_counter() - start, 2),
             **{m: float(np.mean(per_episode[m])) for m in METRICS}}  # fmt: skip
