@@ -11,8 +11,7 @@ import pytest
 from ehcama.cli import main
 from ehcama.experiments import execute_trial, make_plan, run_experiment
 from ehcama.experiments.plan import BUDGETS, DEFAULT_METHODS
-from ehcama.experiments.runner import trial_dir
-from ehcama.experiments.trial import ROW_FIELDS, is_finished
+from ehcama.experiments.trial import ROW_FIELDS, is_finished, read_result, store_result
 from ehcama.train import Trainer
 
 
@@ -90,7 +89,9 @@ def test_a_trial_interrupted_after_a_checkpoint_resumes_to_the_same_result(tmp_p
         execute_trial(spec, tmp_path / "part")
     monkeypatch.setattr(Trainer, "checkpoint", original)
     assert not is_finished(spec, tmp_path / "part")
+    assert (tmp_path / "part" / "run" / "checkpoints" / "last.pt").is_file()
     part = execute_trial(spec, tmp_path / "part")
+    assert "resumed ehcama at 8 episodes" in (tmp_path / "part" / "run" / "train.log").read_text()
     assert part["rows"] == [{**r, "train_wall_s": p["train_wall_s"], "eval_wall_s": p["eval_wall_s"]}
                             for r, p in zip(full["rows"], part["rows"], strict=True)]  # fmt: skip
     assert part["curve"] == full["curve"]
@@ -150,6 +151,9 @@ def test_smoke_experiments_through_ray_share_runs_and_redraw_from_files(tmp_path
         shutil.copy(out / name, copy / name)
     assert main(["plot", str(copy)]) == 0
     assert sorted(p.name for p in copy.glob("*.png")) == ["ablation.png", "scalability.png", "transfer.png"]
+    # A request no node can hold is refused instead of waiting forever.
+    assert main(["experiment", "scalability", *common, "--gpus-per-trial", "1", "--out", str(tmp_path / "gpu")]) == 2
+    assert "--gpus-per-trial 1 is more than this machine has" in capsys.readouterr().err
 
 
 @pytest.mark.parametrize(
@@ -159,9 +163,14 @@ def test_smoke_experiments_through_ray_share_runs_and_redraw_from_files(tmp_path
         (["experiment", "scalability", "--uavs", "10,x"], "--uavs must be a comma-separated list of integers"),
         (["experiment", "transfer", "--methods", "maddpg"], "maddpg has one network per UAV"),
         (["experiment", "scalability", "--backend", "slurm"], "backend must be 'ray' or 'local'"),
-        (["experiment", "scalability", "--cpus-per-trial", "0"], "cpus-per-trial must be a number > 0"),
+        (["experiment", "scalability", "--cpus-per-trial", "0"], "cpus-per-trial must be a finite number > 0"),
         (["experiment", "scalability", "--set", "episodes=0"], "TrainConfig.episodes must be an integer >= 1"),
         (["plot", "no/such/dir"], "is not a directory"),
+        (["experiment", "scalability", "--set", "seed=3"], "--set seed: the grid sets these itself"),
+        (["experiment", "scalability", "--large", "100"], "--large applies to transfer only"),
+        (["experiment", "ablation", "--uavs", "10"], "ablation runs at one team size"),
+        (["experiment", "scalability", "--cpus-per-trial", "inf"], "cpus-per-trial must be a finite number > 0"),
+        (["experiment", "scalability", "--backend", "local", "--address", "x:1"], "--backend local runs in this process"),
     ],
 )
 def test_bad_experiment_input_is_one_line(args, message, capsys, tmp_path, monkeypatch):
@@ -177,6 +186,32 @@ def test_plot_of_a_directory_without_results_says_so(tmp_path, capsys):
     assert "holds no experiment results" in capsys.readouterr().err
 
 
-def test_trial_directories_are_named_by_key(tmp_path):
-    spec = smoke_spec(experiment="scalability", uavs=(4,))
-    assert trial_dir(tmp_path, spec) == tmp_path / "trials" / spec.key
+def test_a_result_from_elsewhere_is_merged_not_swapped(tmp_path):
+    row = {"method": "ehcama", "trained_uavs": 4, "seed": 0, "eval_episodes": 4}
+    store_result(tmp_path, {"key": "k", "rows": [{**row, "eval_uavs": n, "cfe": 0.1} for n in (4, 6, 12)], "curve": []})
+    store_result(tmp_path, {"key": "k", "rows": [{**row, "eval_uavs": n, "cfe": 0.2} for n in (4, 24)], "curve": []})
+    rows = read_result(tmp_path)["rows"]
+    assert [(r["eval_uavs"], r["cfe"]) for r in rows] == [(4, 0.2), (6, 0.1), (12, 0.1), (24, 0.2)]
+
+
+def test_a_failed_trial_is_reported_and_the_others_land(tmp_path, capsys, monkeypatch):
+    from ehcama.experiments import runner
+
+    real = runner.execute_trial
+
+    def fail_for_ddpg(spec, trial_dir, threads=0):
+        if spec.method == "ddpg":
+            raise RuntimeError("out of memory\nat the end")
+        return real(spec, trial_dir, threads=threads)
+
+    monkeypatch.setattr(runner, "execute_trial", fail_for_ddpg)
+    args = ["experiment", "scalability", "--preset", "smoke", "--methods", "sac,ddpg", "--uavs", "4", "--seeds", "0",
+            "--backend", "local", "--out", str(tmp_path)]  # fmt: skip
+    assert main(args) == 2
+    out, err = capsys.readouterr()
+    assert "ehcama: trial failed: ddpg-n4-s0-" in err and "RuntimeError: at the end" in err
+    assert "1 of 2 trials are incomplete (1 failed this time); run the same command again" in err
+    assert [r["method"] for r in read(tmp_path / "scalability.csv")] == ["sac"]
+    monkeypatch.setattr(runner, "execute_trial", real)
+    assert main(args) == 0  # the retry runs only the failed trial
+    assert "2 trials, 1 already finished, 1 to run" in capsys.readouterr().out

@@ -323,10 +323,13 @@ def experiment(experiment: str, preset_name: str, out: Path | None, methods: str
     for path in (*results["paths"].values(), *summary["figures"]):
         click.echo(f"wrote {path}")
     click.echo(f"{summary['ran']} trials run, {summary['skipped']} reused, in {summary['wall_s']:.0f} s")
+    for line in summary["errors"]:
+        click.echo(f"ehcama: trial failed: {line}", err=True)
+    if summary["figure_error"]:
+        click.echo(f"ehcama: no figure: {summary['figure_error']}", err=True)
     if summary["errors"] or results["missing"]:
-        for line in summary["errors"]:
-            click.echo(f"ehcama: trial failed: {line}", err=True)
-        _fail(f"{len(results['missing'])} of {summary['trials']} trials have no result; run the same command again to retry them")
+        _fail(f"{len(results['missing'])} of {summary['trials']} trials are incomplete "
+              f"({len(summary['errors'])} failed this time); run the same command again to retry them")
 
 
 @app.command()

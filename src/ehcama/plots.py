@@ -4,11 +4,14 @@ from __future__ import annotations
 
 import csv
 from pathlib import Path
+from typing import Any
 
 import matplotlib
 
 matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402
+
+from ehcama.io import atomic_write  # noqa: E402
 
 
 def read_csv(path: Path) -> list[dict[str, str]]:
@@ -40,8 +43,13 @@ def learning_curve(run_dir: Path, out: Path | None = None) -> Path:
         ax.grid(alpha=0.3)
     axes[0].legend(fontsize=8)
     fig.tight_layout()
-    tmp = out.with_name(f".{out.stem}.tmp.png")
-    fig.savefig(tmp, dpi=110)
-    plt.close(fig)
-    tmp.replace(out)
-    return out
+    return save_figure(fig, out)
+
+
+def save_figure(fig: Any, out: Path, dpi: int = 110) -> Path:
+    """Write ``fig`` as a PNG atomically and close it."""
+    try:
+        atomic_write(Path(out), lambda handle: fig.savefig(handle, format="png", dpi=dpi))
+    finally:
+        plt.close(fig)
+    return Path(out)

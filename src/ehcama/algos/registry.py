@@ -84,6 +84,10 @@ def register(spec: MethodSpec) -> MethodSpec:
     if spec.critic_sees_actions and spec.encoder != "hgat":
         # the flat vector has no per-neighbour slot to put an observed UAV's action in
         raise ValueError(f"method {spec.name!r}: critic_sees_actions needs the hgat encoder")
+    if spec.critic_sees_actions and spec.communication:
+        # the communication layer would hand a UAV's own action back to it through its
+        # neighbours' messages, a path the actor loss does not detach
+        raise ValueError(f"method {spec.name!r}: critic_sees_actions needs communication=False")
     METHODS[spec.name] = spec
     return spec
 

@@ -31,7 +31,12 @@ def run_experiment(plan: ExperimentPlan, out: Path, **options: Any) -> dict[str,
     files and figure from the trial directories; returns the run summary with ``results``."""
     summary = run_plan(plan, Path(out), **options)
     summary["results"] = write_results(plan, Path(out))
-    summary["figures"] = draw(Path(out), (plan.experiment,)) if summary["results"]["rows"] else []
+    summary["figures"], summary["figure_error"] = [], None
+    if summary["results"]["rows"]:
+        try:
+            summary["figures"] = draw(Path(out), (plan.experiment,))
+        except ValueError as exc:  # e.g. no transferred policy finished: the trial errors say why
+            summary["figure_error"] = str(exc)
     return summary
 
 

@@ -21,20 +21,13 @@ matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402
 
 from ehcama.experiments.results import group_stats, read_rows  # noqa: E402
+from ehcama.plots import save_figure  # noqa: E402
 
 PANELS: tuple[tuple[str, str], ...] = (("cfe", "CFE"), ("coverage", "coverage C"), ("fairness", "fairness F"), ("energy", "energy E"))
 COLOURS: dict[str, str] = {
     "ehcama": "tab:red", "dhcama": "tab:blue", "ddpg": "tab:green", "sac": "tab:purple", "hama": "tab:orange",
     "maddpg": "tab:brown", "variant-a": "tab:pink", "variant-b": "tab:cyan",
 }  # fmt: skip
-
-
-def _save(fig: Any, out: Path) -> Path:
-    tmp = out.with_name(f".{out.stem}.tmp.png")
-    fig.savefig(tmp, dpi=110)
-    plt.close(fig)
-    tmp.replace(out)
-    return out
 
 
 def _methods(rows: list[dict[str, Any]]) -> list[str]:
@@ -61,7 +54,7 @@ def scalability_figure(csv_path: Path, out: Path) -> Path:
     axes[0, 0].legend(fontsize=8)
     fig.suptitle("Scalability: trained and evaluated at N (mean over seeds, 95% bootstrap band)")
     fig.tight_layout()
-    return _save(fig, out)
+    return save_figure(fig, out)
 
 
 def transfer_source(rows: list[dict[str, Any]]) -> float:
@@ -92,7 +85,7 @@ def transfer_figure(csv_path: Path, out: Path) -> Path:
     axes[0, 0].legend(fontsize=7)
     fig.suptitle(f"Zero-shot transfer from N = {int(source)} (mean over seeds, 95% bootstrap band)")
     fig.tight_layout()
-    return _save(fig, out)
+    return save_figure(fig, out)
 
 
 def ablation_figure(csv_path: Path, out: Path) -> Path:
@@ -108,7 +101,7 @@ def ablation_figure(csv_path: Path, out: Path) -> Path:
     seeds = len({r["seed"] for r in rows})
     ax.set_title(f"Ablation: learning curves ({seeds} seeds, 95% bootstrap band)")
     fig.tight_layout()
-    return _save(fig, out)
+    return save_figure(fig, out)
 
 
 FIGURES = {

@@ -167,6 +167,15 @@ def make_plan(
         raise ValueError(f"experiment must be one of {', '.join(EXPERIMENTS)}, got {experiment!r}")
     if preset_name not in PRESETS:
         raise ValueError(f"preset must be one of {', '.join(PRESETS)}, got {preset_name!r}")
+    fixed = sorted(set(overrides or {}) & {"method", "seed", "preset", "env.num_uavs"})
+    if fixed:
+        raise ValueError(f"--set {', '.join(fixed)}: the grid sets these itself; use --methods, --seeds and --uavs")
+    if experiment != "transfer" and large is not None:
+        raise ValueError("--large applies to transfer only")
+    if experiment == "scalability" and transfer_from is not None:
+        raise ValueError("--transfer-from applies to transfer and ablation only")
+    if experiment == "ablation" and uavs is not None:
+        raise ValueError("ablation runs at one team size: give it with --transfer-from, not --uavs")
     budget = BUDGETS[preset_name]
     methods = tuple(methods) if methods else DEFAULT_METHODS[experiment]
     for m in methods:
@@ -198,7 +207,7 @@ def make_plan(
     for method in methods:
         for seed in seeds:
             if experiment == "transfer":
-                targets = tuple(dict.fromkeys((*uavs, *large)))
+                targets = tuple(sorted({source, *uavs, *large}))
                 trials.append(spec(method, source, seed, targets))
                 if seed in native:
                     trials += [spec(method, n, seed, (n,)) for n in uavs if n != source]

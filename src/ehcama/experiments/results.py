@@ -17,7 +17,7 @@ from typing import Any
 
 from ehcama.experiments.plan import ExperimentPlan
 from ehcama.experiments.runner import trial_dir
-from ehcama.experiments.trial import CURVE_FIELDS, ROW_FIELDS, read_result
+from ehcama.experiments.trial import CURVE_FIELDS, ROW_FIELDS, is_finished, read_result
 from ehcama.io import atomic_write_text
 from ehcama.stats import bootstrap_ci
 
@@ -25,12 +25,14 @@ TABLE_METRICS: tuple[str, ...] = ("cfe", "coverage", "fairness", "energy", "retu
 
 
 def collect(plan: ExperimentPlan, out: Path) -> tuple[list[dict[str, Any]], list[dict[str, Any]], list[str]]:
-    """(rows, curve rows, keys of the trials without a result) of the plan's trials in ``out``."""
+    """(rows, curve rows, keys of the trials without every evaluation the plan asks) of the
+    plan's trials in ``out``; the rows of incomplete trials are still returned."""
     rows, curves, missing = [], [], []
     for spec in plan.trials:
         result = read_result(trial_dir(out, spec))
-        if result is None:
+        if not is_finished(spec, trial_dir(out, spec)):
             missing.append(spec.key)
+        if result is None:
             continue
         wanted = set(spec.evals)
         rows += [r for r in result["rows"] if int(r["eval_uavs"]) in wanted]

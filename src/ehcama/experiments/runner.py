@@ -44,6 +44,11 @@ def _tune_trial(config: dict[str, Any], specs: dict[str, dict[str, Any]]) -> Non
     tune.report({"cfe": main["cfe"], "return": main["return"], "result_json": json.dumps(result)})
 
 
+def _error_line(key: str, exc: BaseException) -> str:
+    lines = str(exc).strip().splitlines()
+    return f"{key}: {type(exc).__name__}: {lines[-1] if lines else ''}"
+
+
 def _run_local(pending: list[TrialSpec], out: Path, threads: int) -> list[str]:
     """The same trials in this process, one after another (``backend="local"``: no Ray)."""
     errors = []
@@ -51,23 +56,47 @@ def _run_local(pending: list[TrialSpec], out: Path, threads: int) -> list[str]:
         try:
             execute_trial(spec, trial_dir(out, spec), threads=threads)
         except Exception as exc:  # report every failed trial, keep the others
-            errors.append(f"{spec.key}: {type(exc).__name__}: {str(exc).strip().splitlines()[0] if str(exc).strip() else ''}")
+            errors.append(_error_line(spec.key, exc))
     return errors
 
 
-def _run_tune(pending: list[TrialSpec], out: Path, name: str, cpus: float, gpus: float, address: str | None,
-              max_concurrent: int, verbose: int) -> list[str]:  # fmt: skip
+def _import_ray() -> Any:
     try:
         import ray
-        from ray import tune
+        from ray import tune  # noqa: F401
     except ImportError:
         raise ValueError("experiments run through Ray Tune, which is not installed: pip install 'ehcama[ray]'") from None
+    return ray
+
+
+def _connect(ray: Any, address: str | None, verbose: int) -> None:
+    """Join the cluster at ``address`` (or $RAY_ADDRESS), else start a local Ray."""
     address = address or os.environ.get("RAY_ADDRESS") or None
-    if not ray.is_initialized():
+    if ray.is_initialized():
+        return
+    try:
         if address:
             ray.init(address=address, log_to_driver=verbose > 1)
         else:
             ray.init(include_dashboard=False, log_to_driver=verbose > 1)
+    except (ConnectionError, RuntimeError, ValueError) as exc:
+        where = f"the Ray cluster at {address}" if address else "a local Ray"
+        raise ValueError(f"cannot start {where}: {str(exc).strip().splitlines()[0] if str(exc).strip() else type(exc).__name__}") from None
+
+
+def _run_tune(pending: list[TrialSpec], out: Path, name: str, cpus: float, gpus: float, address: str | None,
+              max_concurrent: int, verbose: int) -> list[str]:  # fmt: skip
+    ray = _import_ray()
+    from ray import tune
+
+    _connect(ray, address, verbose)
+    have = ray.cluster_resources()
+    for kind, want in (("CPU", cpus), ("GPU", gpus)):
+        # Tune waits forever for a trial that no node can hold: refuse it instead. (A cluster
+        # with autoscaling may grow; there, node types are the user's to choose.)
+        if want > have.get(kind, 0.0) and not (address or os.environ.get("RAY_ADDRESS")):
+            flag = "--cpus-per-trial" if kind == "CPU" else "--gpus-per-trial"
+            raise ValueError(f"{flag} {want:g} is more than this machine has ({have.get(kind, 0.0):g} {kind}s)")
     threads = max(1, math.floor(cpus))
     specs = {s.key: s.to_dict() for s in pending}
     trainable = tune.with_resources(tune.with_parameters(_tune_trial, specs=specs), {"cpu": cpus, "gpu": gpus})
@@ -82,19 +111,15 @@ def _run_tune(pending: list[TrialSpec], out: Path, name: str, cpus: float, gpus:
     grid = tuner.fit()
     errors = []
     for result in grid:
-        # A trial that never started (the grid was interrupted) has no config: its directory,
-        # named by its key, still says which trial it is.
-        key = (result.config or {}).get("trial") or (Path(result.path).name if result.path else None)
+        # A trial that never started (the grid was interrupted) has no config and no error:
+        # it has no result either, and is reported as missing.
+        key = (result.config or {}).get("trial")
         if key not in specs:
             continue
-        spec = TrialSpec.from_dict(specs[key])
-        if result.error is not None and "Could not fetch metrics" in str(result.error):
-            continue  # not started: it is reported as missing, not as failed
         if result.error is not None:
-            text = str(result.error).strip().splitlines()
-            errors.append(f"{spec.key}: {text[-1] if text else type(result.error).__name__}")
+            errors.append(_error_line(key, result.error))
         elif result.metrics and "result_json" in result.metrics:
-            store_result(trial_dir(out, spec), json.loads(result.metrics["result_json"]))
+            store_result(trial_dir(out, TrialSpec.from_dict(specs[key])), json.loads(result.metrics["result_json"]))
     return errors
 
 
@@ -116,10 +141,14 @@ def run_plan(
     """
     if backend not in ("ray", "local"):
         raise ValueError(f"backend must be 'ray' or 'local', got {backend!r}")
-    if not (isinstance(cpus_per_trial, int | float) and cpus_per_trial > 0):
-        raise ValueError(f"cpus-per-trial must be a number > 0, got {cpus_per_trial!r}")
-    if not (isinstance(gpus_per_trial, int | float) and gpus_per_trial >= 0):
-        raise ValueError(f"gpus-per-trial must be a number >= 0, got {gpus_per_trial!r}")
+    if not (isinstance(cpus_per_trial, int | float) and math.isfinite(cpus_per_trial) and cpus_per_trial > 0):
+        raise ValueError(f"cpus-per-trial must be a finite number > 0, got {cpus_per_trial!r}")
+    if not (isinstance(gpus_per_trial, int | float) and math.isfinite(gpus_per_trial) and gpus_per_trial >= 0):
+        raise ValueError(f"gpus-per-trial must be a finite number >= 0, got {gpus_per_trial!r}")
+    if backend == "local" and (address or gpus_per_trial):
+        raise ValueError("--backend local runs in this process: --address and --gpus-per-trial need --backend ray")
+    if backend == "ray":
+        _import_ray()
     out = Path(out)
     try:
         (out / "trials").mkdir(parents=True, exist_ok=True)

@@ -28,7 +28,7 @@ import torch
 from ehcama.evaluation import METRICS, run_episodes
 from ehcama.experiments.plan import TrialSpec
 from ehcama.io import atomic_write_json
-from ehcama.train import EVAL_SEED_OFFSET, Trainer
+from ehcama.train import EVAL_SEED_OFFSET, resume, train
 
 ROW_FIELDS: tuple[str, ...] = (
     "method", "trained_uavs", "eval_uavs", "seed", *METRICS,
@@ -67,11 +67,9 @@ def is_finished(spec: TrialSpec, trial_dir: Path) -> bool:
 
 def _train(spec: TrialSpec, run_dir: Path) -> dict[str, Any]:
     """Train the run, resume it from its last checkpoint, or reuse it when it is finished."""
-    if (run_dir / "eval.json").is_file():
-        return json.loads((run_dir / "eval.json").read_text())
-    cfg = spec.train_config()
-    resume = (run_dir / "config.json").is_file()
-    return Trainer(cfg, run_dir, progress=False).train(resume=resume)
+    if (run_dir / "config.json").is_file():
+        return resume(run_dir, progress=False)
+    return train(spec.train_config(), run_dir, progress=False)
 
 
 def _curve(spec: TrialSpec, run_dir: Path) -> list[dict[str, Any]]:
@@ -134,19 +132,26 @@ def _execute(spec: TrialSpec, trial_dir: Path) -> dict[str, Any]:
                      "train_wall_s": trained["train_wall_s"], "eval_episodes": episodes, "eval_wall_s": ev["wall_s"]})  # fmt: skip
     previous = read_result(trial_dir)
     if previous is not None:  # keep the evaluations an earlier experiment asked this trial for
-        asked = set(spec.evals)
-        rows += [r for r in previous["rows"] if int(r["eval_uavs"]) not in asked]
-    rows.sort(key=lambda r: int(r["eval_uavs"]))
+        rows = merge_rows(previous["rows"], rows)
     result = {"key": spec.key, "rows": rows, "curve": _curve(spec, run_dir)}
     atomic_write_json(result_path(trial_dir), result)
     return result
 
 
+def merge_rows(old: list[dict[str, Any]], new: list[dict[str, Any]]) -> list[dict[str, Any]]:
+    """Rows of both, one per evaluated N, the new row where both have one."""
+    by_n = {int(r["eval_uavs"]): r for r in old}
+    by_n.update({int(r["eval_uavs"]): r for r in new})
+    return [by_n[n] for n in sorted(by_n)]
+
+
 def store_result(trial_dir: Path, result: dict[str, Any]) -> None:
-    """Write a result that came back from a trial run elsewhere (a cluster node without shared
-    storage), unless this directory holds one that covers at least as many evaluations."""
+    """Merge a result that came back from a trial run elsewhere (a cluster node without shared
+    storage) into this trial directory's."""
     existing = read_result(trial_dir)
-    if existing is not None and len(existing["rows"]) >= len(result["rows"]):
-        return
+    if existing is not None:
+        result = {**result, "rows": merge_rows(existing["rows"], result["rows"])}
+        if existing == result:
+            return
     Path(trial_dir).mkdir(parents=True, exist_ok=True)
     atomic_write_json(result_path(trial_dir), result)
