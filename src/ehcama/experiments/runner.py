@@ -167,7 +167,7 @@ def run_plan(
             errors = _run_tune(pending, out, name, cpus_per_trial, gpus_per_trial, address, max_concurrent, verbose)
     wall = time.perf_counter() - start
     record = _record(out, plan)
-    record["runs"].append({"started": time.strftime("%Y-%m-%dT%H:%M:%S"), "backend": backend, "ran": len(pending),
+    record["runs"].append({"finished": time.strftime("%Y-%m-%dT%H:%M:%S"), "backend": backend, "ran": len(pending),
                            "skipped": skipped, "errors": errors, "wall_s": round(wall, 1),
                            "cpus_per_trial": cpus_per_trial, "gpus_per_trial": gpus_per_trial})  # fmt: skip
     atomic_write_json(out / f"{plan.experiment}.json", record)
