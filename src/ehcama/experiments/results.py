@@ -93,12 +93,10 @@ def markdown(plan: ExperimentPlan, rows: list[dict[str, Any]], curves: list[dict
         final = [c for c in curves if int(c["episode"]) == last]
         text += f"\nLearning curves: CFE of the periodic evaluations at {last} training episodes, and its mean over the whole curve.\n\n"
         text += "| method | seeds | CFE at the end | mean CFE over the curve |\n|---|---:|---|---|\n"
-        means = []
-        for c in group_stats(curves, ("method", "seed"), ("cfe",)):
-            means.append({"method": c["method"], "seed": c["seed"], "cfe": c["cfe"][0]})
+        per_seed = group_stats(curves, ("method", "seed"), ("cfe",))  # each seed's mean over its curve
         for method in plan.methods:
             end = [c["cfe"] for c in final if c["method"] == method]
-            avg = [c["cfe"] for c in means if c["method"] == method]
+            avg = [c["cfe"][0] for c in per_seed if c["method"] == method]
             if end:
                 text += f"| {method} | {len(end)} | {cell(bootstrap_ci(end))} | {cell(bootstrap_ci(avg))} |\n"
     return text

@@ -70,8 +70,7 @@ def _import_ray() -> Any:
 
 
 def _connect(ray: Any, address: str | None, verbose: int) -> None:
-    """Join the cluster at ``address`` (or $RAY_ADDRESS), else start a local Ray."""
-    address = address or os.environ.get("RAY_ADDRESS") or None
+    """Join the cluster at ``address``, else start a local Ray."""
     if ray.is_initialized():
         return
     try:
@@ -89,12 +88,13 @@ def _run_tune(pending: list[TrialSpec], out: Path, name: str, cpus: float, gpus:
     ray = _import_ray()
     from ray import tune
 
+    address = address or os.environ.get("RAY_ADDRESS") or None
     _connect(ray, address, verbose)
     have = ray.cluster_resources()
     for kind, want in (("CPU", cpus), ("GPU", gpus)):
         # Tune waits forever for a trial that no node can hold: refuse it instead. (A cluster
         # with autoscaling may grow; there, node types are the user's to choose.)
-        if want > have.get(kind, 0.0) and not (address or os.environ.get("RAY_ADDRESS")):
+        if want > have.get(kind, 0.0) and not address:
             flag = "--cpus-per-trial" if kind == "CPU" else "--gpus-per-trial"
             raise ValueError(f"{flag} {want:g} is more than this machine has ({have.get(kind, 0.0):g} {kind}s)")
     threads = max(1, math.floor(cpus))
