@@ -12,9 +12,12 @@ that the whole scalability grid fits a 2-core CPU):
 - ``paper``: the paper's training preset per run, 5 seeds (3 for the ablation), 10K evaluation
   episodes per point (1K at the large teams); GPU or cluster scale.
 - ``quick``: the ``quick`` training preset at 120 training episodes per run (1K warm-up
-  timeslots, the paper's value), 2 seeds (3 for the ablation), 32 evaluation episodes per point
-  (8 at the large teams); in transfer, the reference runs trained at each other N use the first
-  seed only (the transferred policies use both), so that transfer alone fits its time.
+  timeslots, the paper's value) and minibatches of 64 timeslots (the paper's 128 halved: the
+  updates dominate a run's time), 2 seeds (3 for the ablation), 32 evaluation episodes per point
+  and one at the large teams (one episode of 100 to 1000 UAVs already averages over many UAVs;
+  DHCAMA's swarm gathers, so its graphs at 1000 UAVs are near complete and an episode costs
+  minutes); in transfer, the reference runs trained at each other N use the first seed only
+  (the transferred policies use both), so that transfer alone fits its time.
 - ``smoke``: the ``smoke`` training preset, N in {4, 6}, transfer to 12, one seed (two for the
   ablation band); seconds per trial, for tests.
 """
@@ -68,8 +71,8 @@ BUDGETS: dict[str, Budget] = {
     ),
     "quick": Budget(
         seeds=(0, 1), ablation_seeds=(0, 1, 2), uavs=(10, 20, 30, 40, 50),
-        large=(100, 200, 500, 1000), transfer_from=20, eval_episodes=32, large_eval_episodes=8,
-        overrides={"episodes": 120, "warmup_timeslots": 1_000, "eval_every": 20, "eval_episodes": 16,
+        large=(100, 200, 500, 1000), transfer_from=20, eval_episodes=32, large_eval_episodes=1,
+        overrides={"episodes": 120, "warmup_timeslots": 1_000, "batch_size": 64, "eval_every": 20, "eval_episodes": 16,
                    "final_eval_episodes": 16, "checkpoint_every": 40, "gif": False},
         native_seeds=1,
     ),
