@@ -118,6 +118,8 @@ def test_local_backend_writes_the_result_files_and_skips_finished_trials(tmp_pat
     assert {(r["method"], r["seed"]) for r in rows} == {("sac", "0"), ("sac", "1"), ("ddpg", "0"), ("ddpg", "1")}
     md = (tmp_path / "scalability.md").read_text()
     assert "| sac | 4 | 4 | 2 |" in md and "95% bootstrap interval over seeds" in md
+    cfe = md.split("| sac | 4 | 4 | 2 | ")[1].split(" |")[0]  # the long table's CFE cell
+    assert "CFE against N:" in md and f"| sac | {cfe} |" in md  # the same cell in the method x N table
     again = run_experiment(plan, tmp_path, backend="local", echo=lambda *_: None)
     assert again["ran"] == 0 and again["skipped"] == 4
     assert read(tmp_path / "scalability.csv") == rows

@@ -16,7 +16,7 @@ that the whole scalability grid fits a 2-core CPU):
   updates dominate a run's time), 2 seeds (3 for the ablation), 32 evaluation episodes per point
   and one at the large teams (one episode of 100 to 1000 UAVs already averages over many UAVs;
   DHCAMA's swarm gathers, so its graphs at 1000 UAVs are near complete and an episode costs
-  minutes); in transfer, the reference runs trained at each other N use the first seed only
+  about two minutes); in transfer, the reference runs trained at each other N use the first seed only
   (the transferred policies use both), so that transfer alone fits its time.
 - ``smoke``: the ``smoke`` training preset, N in {4, 6}, transfer to 12, one seed (two for the
   ablation band); seconds per trial, for tests.

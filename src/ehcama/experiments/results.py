@@ -2,7 +2,7 @@
 
 ``<experiment>.csv``   tidy rows: method, trained N, evaluated N, seed, the five metrics,
                        training episodes and wall time, evaluation episodes and wall time
-``<experiment>.md``    means over seeds with 95% bootstrap intervals
+``<experiment>.md``    means over seeds with 95% bootstrap intervals, and CFE as a method x N table (scalability, transfer)
 ``ablation_curves.csv``(ablation only) CFE and the other metrics of the periodic evaluations
                        against training episodes, per method and seed
 """
@@ -75,30 +75,52 @@ def group_stats(rows: list[dict[str, Any]], keys: tuple[str, ...], metrics: tupl
     return out
 
 
+def _cell(stat: tuple[float, float, float]) -> str:
+    return f"{stat[0]:.3f} [{stat[1]:.3f}, {stat[2]:.3f}]"
+
+
+def _cfe_by_n(rows: list[dict[str, Any]], plan: ExperimentPlan, title: str) -> str:
+    """One row per method, one column per evaluated N: CFE, mean over seeds [95% interval]."""
+    stats = {(g["method"], int(g["eval_uavs"])): g["cfe"] for g in group_stats(rows, ("method", "eval_uavs"), ("cfe",))}
+    ns = sorted({n for _, n in stats})
+    lines = [f"{title}:\n", "| method | " + " | ".join(f"N = {n}" for n in ns) + " |",
+             "|---|" + "---:|" * len(ns)]  # fmt: skip
+    for method in plan.methods:
+        if any(m == method for m, _ in stats):
+            lines.append(f"| {method} | " + " | ".join(_cell(stats[method, n]) if (method, n) in stats else "" for n in ns) + " |")
+    return "\n".join(lines) + "\n"
+
+
 def markdown(plan: ExperimentPlan, rows: list[dict[str, Any]], curves: list[dict[str, Any]]) -> str:
     """Means over seeds with 95% bootstrap intervals, one row per (method, trained N, evaluated N)."""
-
-    def cell(stat: tuple[float, float, float]) -> str:
-        return f"{stat[0]:.3f} [{stat[1]:.3f}, {stat[2]:.3f}]"
 
     head = ("| method | trained N | evaluated N | seeds | " + " | ".join(TABLE_METRICS) + " |\n"
             + "|---|---:|---:|---:|" + "---|" * len(TABLE_METRICS) + "\n")  # fmt: skip
     lines = [f"| {g['method']} | {int(g['trained_uavs'])} | {int(g['eval_uavs'])} | {g['seeds']} | "
-             + " | ".join(cell(g[m]) for m in TABLE_METRICS) + " |"
+             + " | ".join(_cell(g[m]) for m in TABLE_METRICS) + " |"
              for g in group_stats(rows, ("method", "trained_uavs", "eval_uavs"))]  # fmt: skip
     text = (f"{plan.experiment}, preset {plan.preset}: mean over seeds [95% bootstrap interval over seeds]; "
             "each seed's value is the mean over its evaluation episodes (mean action).\n\n" + head + "\n".join(lines) + "\n")  # fmt: skip
+    if plan.experiment == "scalability":
+        text += "\n" + _cfe_by_n(rows, plan, "CFE against N")
+    elif plan.experiment == "transfer":
+        source = [r for r in rows if int(r["trained_uavs"]) == plan.transfer_from]
+        native = [r for r in rows if int(r["trained_uavs"]) == int(r["eval_uavs"])]
+        text += "\n" + _cfe_by_n(source, plan, f"CFE of the policies trained at N = {plan.transfer_from}, evaluated at N")
+        text += "\n" + _cfe_by_n(native, plan, "CFE of the policies trained and evaluated at N")
     if curves:
         last = max(int(c["episode"]) for c in curves)
         final = [c for c in curves if int(c["episode"]) == last]
         text += f"\nLearning curves: CFE of the periodic evaluations at {last} training episodes, and its mean over the whole curve.\n\n"
         text += "| method | seeds | CFE at the end | mean CFE over the curve |\n|---|---:|---|---|\n"
-        per_seed = group_stats(curves, ("method", "seed"), ("cfe",))  # each seed's mean over its curve
+        curve_cfe: dict[tuple[str, float], list[float]] = defaultdict(list)
+        for c in curves:
+            curve_cfe[(c["method"], c["seed"])].append(float(c["cfe"]))
         for method in plan.methods:
             end = [c["cfe"] for c in final if c["method"] == method]
-            avg = [c["cfe"][0] for c in per_seed if c["method"] == method]
+            avg = [sum(v) / len(v) for (m, _), v in curve_cfe.items() if m == method]  # each seed's mean over its curve
             if end:
-                text += f"| {method} | {len(end)} | {cell(bootstrap_ci(end))} | {cell(bootstrap_ci(avg))} |\n"
+                text += f"| {method} | {len(end)} | {_cell(bootstrap_ci(end))} | {_cell(bootstrap_ci(avg))} |\n"
     return text
 
 
