@@ -283,6 +283,21 @@ def test_connected_components_against_union_find():
             assert all(labels[b, i] == min(j for j in range(n) if ref[i, j]) for i in range(n))
 
 
+def test_connected_components_of_long_chains_numbered_at_random():
+    # the labelling's hardest case: paths whose node numbers are shuffled along the chain
+    gen = torch.Generator().manual_seed(2)
+    n = 300
+    adj = torch.eye(n, dtype=torch.bool).repeat(3, 1, 1)
+    expected = torch.empty(3, n, dtype=torch.long)
+    for b, pieces in enumerate((1, 2, 5)):  # one chain, two chains, five chains
+        order = torch.randperm(n, generator=gen)
+        for chain in order.chunk(pieces):
+            adj[b, chain[:-1], chain[1:]] = True
+            adj[b, chain[1:], chain[:-1]] = True
+            expected[b, chain] = chain.min()
+    assert torch.equal(connected_components(adj), expected)
+
+
 # ---------------------------------------------------------------------------- observations
 def test_graphs_have_self_loops_and_inclusive_ranges():
     env = make_env([[100, 100], [115, 100], [130, 100], [161, 100]], [[100, 115], [100, 116]])
@@ -422,8 +437,12 @@ def test_unknown_config_key_lists_accepted_fields():
 def test_bad_actions_are_rejected(actions, message):
     env = ReconEnv(ReconConfig(num_uavs=3, num_pois=5), seed=0)
     env.reset()
+    env.step(torch.full((1, 3, 2), 0.5))
+    before = env.state_dict()
     with pytest.raises(ValueError, match=message):
         env.step(actions)
+    after = env.state_dict()  # a rejected step changes nothing
+    assert all(torch.equal(after[key], value) for key, value in before.items())
 
 
 @pytest.mark.parametrize(

@@ -9,7 +9,6 @@ the component diameter).
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
 from typing import Any, Literal
 
 import torch
@@ -43,63 +42,123 @@ def pairwise_sq_dist(a: Tensor, b: Tensor) -> Tensor:
     range tests at the boundary (``distance <= range``) are exact for representable positions;
     per axis rather than over a trailing size-2 dimension, which is several times faster.
     """
-    ax, ay = a.unbind(-1)
     bx, by = b.unbind(-1)
+    return sq_dist_to(a, bx, by)
+
+
+def sq_dist_to(a: Tensor, bx: Tensor, by: Tensor) -> Tensor:
+    """:func:`pairwise_sq_dist` to points given as coordinate planes ``bx, by (B, Q)``.
+
+    Contiguous planes let ``torch.compile`` vectorize the inner loop over the points (interleaved
+    ``(x, y)`` pairs are loaded one scalar at a time)."""
+    ax, ay = a.unbind(-1)
     dx = ax.unsqueeze(2) - bx.unsqueeze(1)
     dy = ay.unsqueeze(2) - by.unsqueeze(1)
     return torch.addcmul(dx * dx, dy, dy)
 
 
+def _mask(condition: Tensor) -> Tensor:
+    """A bool ``condition`` to return from the step: itself, or, inside a graph compiled for the
+    CPU, the same 0/1 values as uint8, which the step views as bool once the graph has returned.
+
+    Measured on this project's CPUs (AVX-512, torch 2.13): inductor's vectorized store of a bool
+    tensor is some 30x slower than its float -> uint8 store of the same values, and a ``view`` to
+    bool inside the graph brings the slow store back."""
+    if torch.compiler.is_compiling() and condition.device.type == "cpu":
+        return torch.where(condition, 1.0, 0.0).to(torch.uint8)
+    return condition
+
+
+def _within(d2: Tensor, limit: float) -> Tensor:
+    """The graph mask ``d2 <= limit``, through :func:`_mask`."""
+    return _mask(d2 <= limit)
+
+
+def _as_bool(mask: Tensor) -> Tensor:
+    """A mask from :func:`_within` as bool (a free view of the uint8 bytes)."""
+    return mask.view(torch.bool) if mask.dtype == torch.uint8 else mask
+
+
+def _sv_round(labels: Tensor, non_edge: Tensor) -> tuple[Tensor, Tensor]:
+    """One round of min-label hooking with shortcuts, after FastSV (Zhang, Azad and Hu, 2020):
+    every node and its parent adopt the smallest label among the node's neighbours, then two
+    pointer jumps.
+
+    ``labels (B, N)`` are float node indices with ``labels[i] <= i``, each the index of a node of
+    i's component; ``non_edge (B, N, N)`` is 0 on edges and N elsewhere, so that a masked minimum
+    is an addition. Every round keeps both invariants and lowers the label of any node with a
+    lower-labelled neighbour, so rounds until nothing changes give each component its smallest
+    index. Their number grows with the log of the component diameter: labels settle after 4
+    rounds on a random 100-UAV swarm and after 7 on a 1000-node path numbered at random. Returns the new labels and whether the given ones had
+    already settled (every node's label equal to its neighbours': then nothing changed).
+    """
+    low = (labels.unsqueeze(1) + non_edge).amin(-1)  # smallest label among the neighbours
+    settled = torch.eq(low, labels).all()
+    new = labels.scatter_reduce(1, labels.long(), low, "amin")  # the parent adopts it
+    new = torch.minimum(new, low)
+    new = torch.gather(new, 1, new.long())
+    return torch.gather(new, 1, new.long()), settled
+
+
+def _sv_rounds(n: int) -> int:
+    """Rounds of :func:`_sv_round` that a compiled step runs (enough for almost every graph of
+    the environment; a compiled step whose labels had not settled falls back to the eager
+    step, which runs rounds until they do)."""
+    return math.ceil(math.log2(n + 1) / 2) + 2
+
+
+def _labels_from(non_edge: Tensor, rounds: int) -> tuple[Tensor, Tensor]:
+    """Float labels after ``rounds`` rounds from the identity, and whether they are final
+    (settled before the last round)."""
+    batch, n = non_edge.shape[:2]
+    labels = torch.arange(n, dtype=non_edge.dtype, device=non_edge.device).expand(batch, n)
+    settled = torch.zeros((), dtype=torch.bool, device=non_edge.device)
+    for _ in range(rounds):
+        labels, settled = _sv_round(labels, non_edge)
+    return labels, settled
+
+
+def _components(non_edge: Tensor) -> Tensor:
+    """Final float labels: rounds until they settle (one host sync per round)."""
+    batch, n = non_edge.shape[:2]
+    labels = torch.arange(n, dtype=non_edge.dtype, device=non_edge.device).expand(batch, n)
+    while True:
+        labels, settled = _sv_round(labels, non_edge)
+        if bool(settled):
+            return labels
+
+
 def connected_components(adj: Tensor) -> Tensor:
     """Component labels ``(B, N)`` of symmetric boolean graphs ``adj (B, N, N)`` with self-loops.
 
-    Each node ends labelled with the smallest node index of its component. Min-label
-    propagation with pointer jumping: a label is always the index of a node of the same
-    component and the component minimum never changes, so the fixed point is the minimum. The
-    loop is over iterations (about log of the component diameter), each fully batched. Labels
-    are floats so that masking is an addition (exact for N < 2^24) instead of a slower
-    ``torch.where`` over an expanded tensor.
+    Each node ends labelled with the smallest node index of its component: FastSV rounds (see
+    :func:`_sv_round`), batched, repeated until the labels settle (a few rounds: about the log of
+    the component diameter). Labels are floats inside, so that masking is an addition (exact
+    for N < 2^24) instead of a slower ``torch.where`` over an expanded tensor.
     """
-    batch, n = adj.shape[:2]
-    labels = torch.arange(n, dtype=torch.float32, device=adj.device).expand(batch, n)
-    non_edge = (~adj).float() * n  # pushes non-neighbours' labels above every real label
-    while True:
-        neighbour_min = (labels.unsqueeze(1) + non_edge).amin(-1)
-        new = torch.minimum(labels, neighbour_min)
-        new = torch.gather(new, 1, new.long())  # pointer jumping: adopt the label of one's label
-        if torch.equal(new, labels):
-            return labels.long()
-        labels = new
+    return _components((~adj).float() * adj.shape[-1]).long()
+
+
+def _reachable(link: Tensor) -> Tensor:
+    """Transitive closure ``(B, N, N)`` as float 0/1 of float 0/1 graphs with self-loops, by
+    repeated squaring: a fixed, small number of batched matmuls, exact and cheapest for small
+    teams (O(N^3 log N) against the labelling's O(N^2) per round)."""
+    reach = link
+    for _ in range(max(1, math.ceil(math.log2(link.shape[-1])))):
+        reach = torch.bmm(reach, reach).clamp_(max=1.0)
+    return reach
+
+
+_CLOSURE_MAX_N = 48  # the closure above this team size, the labelling of connected_components below
 
 
 def same_component(adj: Tensor) -> Tensor:
-    """``(B, N, N)`` bool: UAVs i and j lie in the same connected component of ``adj``.
-
-    Small teams use the transitive closure by repeated squaring (a fixed, small number of
-    batched matmuls: cheapest in kernel launches); large teams the labelling of
-    :func:`connected_components` (O(N^2) per iteration instead of O(N^3)). Both are exact.
-    """
-    n = adj.shape[-1]
-    if n > _CLOSURE_MAX_N:
-        labels = connected_components(adj)
-        return labels.unsqueeze(2) == labels.unsqueeze(1)
-    reach = adj.float()
-    for _ in range(max(1, math.ceil(math.log2(n)))):
-        reach = torch.bmm(reach, reach).clamp_(max=1.0)
-    return reach > 0
-
-
-_CLOSURE_MAX_N = 48
-
-
-@dataclass
-class StepInfo:
-    """Quantities of one timeslot computed at the new positions (all batch first)."""
-
-    cover: Tensor  # (B, N, n) bool, UAV i covers PoI k
-    energy: Tensor  # (B, N) float
-    penalty: Tensor  # (B, N) bool, p_i
-    reward: Tensor  # (B, N) float
+    """``(B, N, N)`` bool: nodes i and j lie in the same connected component of ``adj``, by the
+    closure for N <= 48 and the labelling above (both exact)."""
+    if adj.shape[-1] <= _CLOSURE_MAX_N:
+        return _reachable(adj.float()) > 0
+    labels = connected_components(adj)
+    return labels.unsqueeze(2) == labels.unsqueeze(1)
 
 
 class ReconEnv:
@@ -146,7 +205,7 @@ class ReconEnv:
         self.compiled = compile
         # torch.compile (inductor) fuses the step; it needs a C++ compiler on the CPU (Triton on
         # CUDA) and compiles once per (num_envs, N, obs_mode) on the first step.
-        self._transition = torch.compile(self._transition_eager, dynamic=False) if compile else self._transition_eager
+        self._transition = torch.compile(self._transition_eager, dynamic=False, options=self._compile_options()) if compile else self._transition_eager
         self.obs_mode: ObsMode = obs_mode
         self.generator = torch.Generator(device=self.device)
         self._seed(seed)
@@ -164,9 +223,22 @@ class ReconEnv:
         self._eye = torch.eye(N, dtype=torch.bool, device=self.device)
         scale = [1 / self.config.area] * 2 + [1 / self.config.v_max] * 2
         self._state_scale = torch.tensor(scale, device=self.device)
-        self._poi_cache: tuple[Tensor, Tensor] | None = None
+        self._poi_cache: tuple[Tensor, tuple[Tensor, Tensor, Tensor, Tensor]] | None = None
+        self._t_max = 0  # max(t) over the envs, kept on the host
         self._not_eye = ~self._eye
+        self._not_eye_f = self._not_eye.float()
         self._obs: ReconObs | None = None
+
+    def _compile_options(self) -> dict[str, Any]:
+        """Inductor options of the compiled step. On the CPU: a C++ wrapper around the kernels
+        (a Python one costs more per call than a small step's arithmetic), and one thread when
+        the step is smaller than ATen's parallel grain (32,768 elements), where starting and
+        joining the kernels' OpenMP regions costs more than the work they split."""
+        if self.device.type != "cpu":
+            return {}
+        c = self.config
+        small = self.num_envs * c.num_uavs * (c.num_uavs + c.num_pois) < 32768
+        return {"cpp_wrapper": True, **({"cpp.threads": 1} if small else {})}
 
     # ------------------------------------------------------------------ seeding and resets
     def _seed(self, seed: int | None) -> None:
@@ -205,6 +277,7 @@ class ReconEnv:
 
     def _clear_stats(self, mask: Tensor) -> None:
         self.t = torch.where(mask, torch.zeros_like(self.t), self.t)
+        self._t_max = int(self.t.max())
         zero = torch.zeros((), device=self.device)
         self.poi_cover_time = torch.where(mask.unsqueeze(1), zero, self.poi_cover_time)
         self.coverage_sum = torch.where(mask, zero, self.coverage_sum)
@@ -270,16 +343,13 @@ class ReconEnv:
             setattr(self, key, torch.where(mask.view(-1, 1, 1), tensor.clone(), current))
 
     # ------------------------------------------------------------------ the step
-    def _check_actions(self, actions: Tensor) -> Tensor:
+    def _as_actions(self, actions: Tensor) -> Tensor:
+        """Actions as float32 on the device, shape checked (finiteness is checked in the step)."""
         want = (self.num_envs, self.config.num_uavs, 2)
         actions = torch.as_tensor(actions, device=self.device)
         if tuple(actions.shape) != want:
             raise ValueError(f"actions must have shape {want} (num_envs, num_uavs, 2), got {tuple(actions.shape)}")
-        if not actions.is_floating_point():
-            actions = actions.float()
-        if not torch.isfinite(actions).all():
-            raise ValueError("actions must be finite (got NaN or inf)")
-        return actions.to(torch.float32).clamp(-1.0, 1.0)
+        return actions if actions.dtype == torch.float32 else actions.to(torch.float32)
 
     def step(self, actions: Tensor) -> tuple[ReconObs, Tensor, Tensor, dict[str, Any]]:
         """Advance every environment by one timeslot.
@@ -294,37 +364,44 @@ class ReconEnv:
         if self._obs is None:
             raise RuntimeError("call reset() before step()")
         c = self.config
-        a = self._check_actions(actions)
-        sums = (self.poi_cover_time, self.coverage_sum, self.energy_sum, self.return_sum)
-        pos, vel, energy, penalty, fields, cover, reward, sums = self._transition(self.uav_pos, self.uav_vel, self.poi_pos, a, self._poi_obs(), sums)
-        self.uav_pos, self.uav_vel = pos, vel
+        args = (self.uav_pos, self.uav_vel, self._as_actions(actions), self._pois(), self.t,
+                (self.poi_cover_time, self.coverage_sum, self.energy_sum, self.return_sum))  # fmt: skip
+        out = self._transition(*args)
+        if not bool(out[-1]):  # nothing has been changed yet
+            if not bool(torch.isfinite(args[2]).all()):
+                raise ValueError("actions must be finite (got NaN or inf)")
+            # The compiled step runs a fixed number of component-labelling rounds; on the rare
+            # graph whose labels had not settled by then, the eager step (rounds until settled)
+            # gives the exact result.
+            out = self._transition_eager(*args)
+        pos, vel, energy, penalty, (uav, obs_uav, obs_poi, comm, flat), cover, reward, t, done, sums, _ = out
+        self.uav_pos, self.uav_vel, self.t = pos, vel, t
         self.poi_cover_time, self.coverage_sum, self.energy_sum, self.return_sum = sums
-        obs = ReconObs(*fields)
-        info = StepInfo(cover=cover, energy=energy, penalty=penalty, reward=reward)
-        self.t = self.t + 1
-        done = self.t >= c.horizon
-
-        out: dict[str, Any] = {"energy": energy, "penalty": penalty, "cover": info.cover}
-        if bool(done.any()):
-            out["episode"] = episode_metrics(
+        obs = ReconObs(uav, args[3][1], _as_bool(obs_uav), _as_bool(obs_poi), _as_bool(comm), flat)
+        info: dict[str, Any] = {"energy": energy, "penalty": _as_bool(penalty), "cover": _as_bool(cover)}
+        self._t_max += 1
+        if self._t_max >= c.horizon:  # max(t) is tracked on the host: no device sync per step
+            info["episode"] = episode_metrics(
                 coverage_sum=self.coverage_sum,
                 cover_time=self.poi_cover_time,
                 energy_sum=self.energy_sum,
                 steps=self.t.float(),
                 extra={"return": self.return_sum},
             )
-            out["final_obs"] = obs
-            out["done_mask"] = done
+            info["final_obs"] = obs
+            info["done_mask"] = done
             self._reset_where(done)
             fresh = self._observe_now()
             obs = fresh.where(done, obs)
         self._obs = obs
-        return obs, info.reward, done, out
+        return obs, reward, done, info
 
     # ------------------------------------------------------------------ graphs and reward
     def _observe_now(self) -> ReconObs:
         """The observation of the current state (resets and restores)."""
-        return ReconObs(*self._observe(self.uav_pos, self.uav_vel, self.poi_pos, self._poi_obs())[0])
+        pois = self._pois()
+        uav, obs_uav, obs_poi, comm, flat = self._observe(self.uav_pos, self.uav_vel, pois)[0]
+        return ReconObs(uav, pois[1], obs_uav, obs_poi, comm, flat)
 
     def _kinematics(self, uav_pos: Tensor, uav_vel: Tensor, a: Tensor) -> tuple[Tensor, Tensor, Tensor, Tensor]:
         """New positions and velocities, energy and out-of-area flags of actions ``a``."""
@@ -342,62 +419,92 @@ class ReconEnv:
         energy = speed.mul_(c.e_move / c.v_max).add_(c.e_hover)
         return pos, vel, energy, penalty
 
-    def _observe(self, uav_pos: Tensor, uav_vel: Tensor, poi_pos: Tensor, poi_obs: Tensor) -> tuple[tuple, Tensor]:
-        """The fields of :class:`ReconObs` at these positions, and the squared distances to every
-        entity ``(B, N, N + n)``."""
+    def _observe(self, uav_pos: Tensor, uav_vel: Tensor, pois: tuple[Tensor, Tensor, Tensor, Tensor]) -> tuple[tuple, Tensor, Tensor]:
+        """The fields of :class:`ReconObs` but the PoIs' (``uav, obs_uav, obs_poi, comm, flat``) at
+        these positions, and the squared distances
+        ``(B, N, N)`` between UAVs and ``(B, N, n)`` from UAVs to PoIs. The diagonal is exactly
+        0, so every UAV is its own neighbour in both graphs."""
+        c = self.config
+        poi_pos, _, poi_x, poi_y = pois
+        d_uu = pairwise_sq_dist(uav_pos, uav_pos)
+        d_up = sq_dist_to(uav_pos, poi_x, poi_y)
+        obs_uav, obs_poi = _within(d_uu, c.obs_range**2), _within(d_up, c.obs_range**2)
+        comm = _within(d_uu, c.comm_range**2)
+        uav = torch.cat([uav_pos, uav_vel], dim=-1).mul_(self._state_scale)
+        flat = self._flat(uav_pos, uav_vel, poi_pos, d_uu, d_up) if self.obs_mode != "graph" else None
+        return (uav, obs_uav, obs_poi, comm, flat), d_uu, d_up
+
+    def _score(self, comm: Tensor, cover_mask: Tensor, energy: Tensor, penalty: Tensor) -> tuple[Tensor, Tensor, Tensor]:
+        """The reward ``(B, N)`` of SPEC section 1, the coverage ``(B, N, n)`` as float 0/1, and
+        whether the sharing groups are exact (always, except in a compiled step; see ``step``).
+
+        ``comm`` and ``cover_mask`` are the masks of :func:`_within` (bool, or uint8 in a graph
+        compiled for the CPU): reading them, rather than recomputing them from the distances,
+        lets the compiled loops load contiguous bytes."""
         c = self.config
         N = c.num_uavs
-        # One distance computation to every entity (UAVs then PoIs) instead of two: the step is
-        # bound by per-operator overhead at small batches. The diagonal is exactly 0, so every
-        # UAV is its own neighbour in both graphs.
-        d_all = pairwise_sq_dist(uav_pos, torch.cat([uav_pos, poi_pos], dim=1))
-        d_uu, d_up = d_all[..., :N], d_all[..., N:]  # (B, N, N), (B, N, n)
-        observed = d_all <= c.obs_range**2
-        obs_uav, obs_poi = observed[..., :N], observed[..., N:]
-        comm = d_uu <= c.comm_range**2
-        uav = torch.cat([uav_pos, uav_vel], dim=-1).mul_(self._state_scale)
-        flat = self._flat(uav_pos, uav_vel, poi_pos, d_uu, d_up, obs_uav & self._not_eye, obs_poi) if self.obs_mode != "graph" else None
-        return (uav, poi_obs, obs_uav, obs_poi, comm, flat), d_all
-
-    def _score(self, d_up: Tensor, comm: Tensor, energy: Tensor, penalty: Tensor) -> tuple[Tensor, Tensor]:
-        """Coverage ``(B, N, n)`` and the reward ``(B, N)`` of SPEC section 1."""
-        c = self.config
-        cover = d_up <= c.recon_range**2  # (B, N, n)
-        same = same_component(comm) if c.share_scope == "group" else comm
         # Counting in float32 (exact for these integer counts) avoids the bool -> int64 copies
-        # that sums over bool tensors make, the largest cost of the step otherwise.
-        others = (same & self._not_eye).float()  # (B, N, N) the other UAVs of G_i
-        cover_f = cover.float()
-        # PoIs covered by at least one other UAV of G_i: a batched (N x N) @ (N x n) product.
-        other_cover = torch.bmm(others, cover_f).clamp_(max=1.0)
+        # that sums over bool tensors make.
+        cover = cover_mask.to(torch.float32)
+        link_f = comm.to(torch.float32)
+        settled = torch.ones((), dtype=torch.bool, device=comm.device)
+        if c.share_scope == "group" and N > _CLOSURE_MAX_N:
+            # G_i is i's connected component: label it, then count each PoI's coverage per
+            # component with a scatter over the labels, O(N n) rather than the O(N^2 n) of an
+            # (N x N) @ (N x n) product.
+            non_edge = (1.0 - link_f) * N
+            if torch.compiler.is_compiling():
+                labels, settled = _labels_from(non_edge, _sv_rounds(N))
+            else:
+                labels = _components(non_edge)
+            idx = labels.long()
+            idx_k = idx.unsqueeze(-1).expand_as(cover)
+            in_group = torch.zeros_like(cover).scatter_add_(1, idx_k, cover).gather(1, idx_k)
+            other_cover = in_group - cover  # other UAVs of G_i covering PoI k
+            size = torch.zeros_like(labels).scatter_add_(1, idx, torch.ones_like(labels)).gather(1, idx)
+            n_share = size - 1.0
+        else:
+            # small teams: G_i from the closure (group) or the direct neighbours, and each
+            # PoI's count of other covering UAVs of G_i as a batched (N x N) @ (N x n) product
+            others = (_reachable(link_f) if c.share_scope == "group" else link_f) * self._not_eye_f
+            other_cover = torch.bmm(others, cover)
+            n_share = others.sum(-1)
+        other_cover = other_cover.clamp_(max=1.0)  # 1 where some other UAV of G_i covers PoI k
         n_shared = other_cover.sum(-1)
-        n_indv = cover_f.sum(-1) - (cover_f * other_cover).sum(-1)
-        n_share = others.sum(-1)
+        n_indv = cover.sum(-1) - (cover * other_cover).sum(-1)  # covered by i alone
         r_indv = n_indv - (n_indv == 0).float()  # -1 when nothing is covered individually
         # n_shared > 0 implies N_share > 0; n_shared == 0 gives 0 either way
         r_shared = n_shared / n_share.clamp_min(1.0)
         reward = (c.eta1 * r_indv + c.eta2 * r_shared) / energy - penalty.float()
-        return cover, reward
+        return reward, cover, settled
 
-    def _transition_eager(self, uav_pos: Tensor, uav_vel: Tensor, poi_pos: Tensor, a: Tensor, poi_obs: Tensor,
-                          sums: tuple[Tensor, Tensor, Tensor, Tensor]) -> tuple:  # fmt: skip
-        """One timeslot as a pure function of tensors: kinematics, graphs, coverage, reward and the
-        episode sums. ``compile=True`` runs it through ``torch.compile``, which fuses its
+    def _transition_eager(self, uav_pos: Tensor, uav_vel: Tensor, a: Tensor, pois: tuple[Tensor, Tensor, Tensor, Tensor],
+                          t: Tensor, sums: tuple[Tensor, Tensor, Tensor, Tensor]) -> tuple:  # fmt: skip
+        """One timeslot as a pure function of tensors: kinematics, graphs, coverage, reward, the
+        clock and the episode sums, and last a flag: the actions were finite and the sharing
+        groups are exact. ``compile=True`` runs it through ``torch.compile``, which fuses its
         element-wise work into a few loops (the step is memory-bound: each unfused operator
-        writes and reads a ``(B, N, N + n)`` temporary)."""
+        writes and reads a ``(B, N, n)`` temporary)."""
+        finite = torch.isfinite(a).all()
+        a = a.nan_to_num(0.0, 0.0, 0.0).clamp(-1.0, 1.0)  # finite either way; the step raises when not `finite`
         pos, vel, energy, penalty = self._kinematics(uav_pos, uav_vel, a)
-        fields, d_all = self._observe(pos, vel, poi_pos, poi_obs)
-        cover, reward = self._score(d_all[..., self.config.num_uavs :], fields[4], energy, penalty)
+        fields, _, d_up = self._observe(pos, vel, pois)
+        cover_mask = _within(d_up, self.config.recon_range**2)
+        reward, cover, settled = self._score(fields[3], cover_mask, energy, penalty)
         cover_time, coverage_sum, energy_sum, return_sum = sums
-        covered = cover.any(1).float()  # (B, n)
+        covered = cover.amax(1)  # (B, n) covered by some UAV
         sums = (cover_time + covered, coverage_sum + covered.mean(-1), energy_sum + energy.mean(-1), return_sum + reward.mean(-1))
-        return pos, vel, energy, penalty, fields, cover, reward, sums
+        t = t + 1
+        done = t >= self.config.horizon
+        return pos, vel, energy, _mask(penalty), fields, cover_mask, reward, t, done, sums, finite & settled
 
-    def _poi_obs(self) -> Tensor:
-        """PoI local states; PoIs are static within an episode, so this is cached per tensor
-        (``poi_pos`` is replaced, never written in place, whenever the PoIs change)."""
+    def _pois(self) -> tuple[Tensor, Tensor, Tensor, Tensor]:
+        """PoI local states and coordinate planes; PoIs are static within an episode, so these
+        are cached per tensor (``poi_pos`` is replaced, never written in place, whenever the PoIs
+        change)."""
         if self._poi_cache is None or self._poi_cache[0] is not self.poi_pos:
-            self._poi_cache = (self.poi_pos, self.poi_pos / self.config.area)
+            x, y = self.poi_pos.unbind(-1)
+            self._poi_cache = (self.poi_pos, (self.poi_pos, self.poi_pos / self.config.area, x.contiguous(), y.contiguous()))
         return self._poi_cache[1]
 
     def flat_layout(self) -> dict[str, tuple[int, int]]:
@@ -407,7 +514,7 @@ class ReconEnv:
         p0 = u0 + 5 * c.flat_uavs
         return {"own": (0, 4), "uavs": (u0, p0), "pois": (p0, p0 + 3 * c.flat_pois)}
 
-    def _flat(self, uav_pos: Tensor, uav_vel: Tensor, poi_pos: Tensor, d_uu: Tensor, d_up: Tensor, obs_others: Tensor, obs_poi: Tensor) -> Tensor:
+    def _flat(self, uav_pos: Tensor, uav_vel: Tensor, poi_pos: Tensor, d_uu: Tensor, d_up: Tensor) -> Tensor:
         """Flat vector ``(B, N, F)``: own state (pos / area, vel / v_max); then up to
         ``flat_uavs`` observed UAVs nearest first as (present, rel pos / obs_range,
         vel / v_max); then up to ``flat_pois`` observed PoIs as (present, rel pos / obs_range);
@@ -437,9 +544,9 @@ class ReconEnv:
             return slot.reshape(B, N, -1)
 
         if c.flat_uavs:
-            parts.append(nearest(d_uu, obs_others, c.flat_uavs, uav_pos, uav_vel / c.v_max))
+            parts.append(nearest(d_uu, (d_uu <= c.obs_range**2) & self._not_eye, c.flat_uavs, uav_pos, uav_vel / c.v_max))
         if c.flat_pois:
-            parts.append(nearest(d_up, obs_poi, c.flat_pois, poi_pos, None))
+            parts.append(nearest(d_up, d_up <= c.obs_range**2, c.flat_pois, poi_pos, None))
         return torch.cat(parts, dim=-1)
 
     # ------------------------------------------------------------------ helpers
@@ -468,6 +575,7 @@ class ReconEnv:
                 raise ValueError(f"ReconEnv state {name!r} must have shape {tuple(current.shape)}, got {got}")
             setattr(self, name, value.to(device=self.device, dtype=current.dtype).clone())
         self.generator.set_state(state["generator"].cpu())
+        self._t_max = int(self.t.max())
         self._obs = self._observe_now()
 
     def state(self) -> dict[str, Tensor]:
