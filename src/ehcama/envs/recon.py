@@ -61,7 +61,7 @@ def _mask(condition: Tensor) -> Tensor:
     """A bool ``condition`` to return from the step: itself, or, inside a graph compiled for the
     CPU, the same 0/1 values as uint8, which the step views as bool once the graph has returned.
 
-    Measured on this project's CPUs (AVX-512, torch 2.13): inductor's vectorized store of a bool
+    Measured on an AVX-512 CPU with torch 2.13: inductor's vectorized store of a bool
     tensor is some 30x slower than its float -> uint8 store of the same values, and a ``view`` to
     bool inside the graph brings the slow store back."""
     if torch.compiler.is_compiling() and condition.device.type == "cpu":
@@ -89,8 +89,9 @@ def _sv_round(labels: Tensor, non_edge: Tensor) -> tuple[Tensor, Tensor]:
     is an addition. Every round keeps both invariants and lowers the label of any node with a
     lower-labelled neighbour, so rounds until nothing changes give each component its smallest
     index. Their number grows with the log of the component diameter: labels settle after 4
-    rounds on a random 100-UAV swarm and after 7 on a 1000-node path numbered at random. Returns the new labels and whether the given ones had
-    already settled (every node's label equal to its neighbours': then nothing changed).
+    rounds on a random 100-UAV swarm and after 7 on a 1000-node path numbered at random.
+    Returns the new labels and whether the given ones had already settled (every node's label
+    equal to its neighbours': then nothing changed).
     """
     low = (labels.unsqueeze(1) + non_edge).amin(-1)  # smallest label among the neighbours
     settled = torch.eq(low, labels).all()
@@ -149,7 +150,7 @@ def _reachable(link: Tensor) -> Tensor:
     return reach
 
 
-_CLOSURE_MAX_N = 48  # the closure above this team size, the labelling of connected_components below
+_CLOSURE_MAX_N = 48  # sharing groups by the closure up to this team size, by the labelling above
 
 
 def same_component(adj: Tensor) -> Tensor:
@@ -172,7 +173,9 @@ class ReconEnv:
         obs_mode: "graph" (graph form only), "flat" (adds the flat vector) or "both"; the graph
             fields are always present since the flat vector is derived from the same distances.
         compile: run the step's arithmetic through ``torch.compile`` (same results up to float
-            rounding; a one-off compile of tens of seconds, then a faster step).
+            rounding; a one-off compile of seconds, then a faster step). ``eager_redos`` counts
+            the compiled steps redone eagerly because their component labels had not settled in
+            the compiled step's fixed rounds.
 
     Observations are :class:`ReconObs`. ``step`` returns ``(obs, reward, done, info)``; when
     ``done`` (at the horizon, for every env in lockstep unless reset by index), ``info["episode"]``
@@ -225,6 +228,7 @@ class ReconEnv:
         self._state_scale = torch.tensor(scale, device=self.device)
         self._poi_cache: tuple[Tensor, tuple[Tensor, Tensor, Tensor, Tensor]] | None = None
         self._t_max = 0  # max(t) over the envs, kept on the host
+        self.eager_redos = 0  # compiled steps redone eagerly (labels not settled in the fixed rounds)
         self._not_eye = ~self._eye
         self._not_eye_f = self._not_eye.float()
         self._obs: ReconObs | None = None
@@ -374,13 +378,14 @@ class ReconEnv:
             # graph whose labels had not settled by then, the eager step (rounds until settled)
             # gives the exact result.
             out = self._transition_eager(*args)
+            self.eager_redos += 1
         pos, vel, energy, penalty, (uav, obs_uav, obs_poi, comm, flat), cover, reward, t, done, sums, _ = out
         self.uav_pos, self.uav_vel, self.t = pos, vel, t
         self.poi_cover_time, self.coverage_sum, self.energy_sum, self.return_sum = sums
         obs = ReconObs(uav, args[3][1], _as_bool(obs_uav), _as_bool(obs_poi), _as_bool(comm), flat)
         info: dict[str, Any] = {"energy": energy, "penalty": _as_bool(penalty), "cover": _as_bool(cover)}
         self._t_max += 1
-        if self._t_max >= c.horizon:  # max(t) is tracked on the host: no device sync per step
+        if self._t_max >= c.horizon:  # max(t) is tracked on the host: no device read to test it
             info["episode"] = episode_metrics(
                 coverage_sum=self.coverage_sum,
                 cover_time=self.poi_cover_time,
