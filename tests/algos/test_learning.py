@@ -25,9 +25,11 @@ from ehcama.train import Trainer
 DEDICATED = {"ehcama", "variant-b"}
 SEEDS = (0, 1)
 """A method must learn with one of these seeds, tried in turn. One seed is not enough on every
-machine: a run rounds differently with each CPU vector ISA (AVX2, AVX-512), and RL training is
-chaotic, so a seed that learns on one CPU may still be at its start on another after this
-budget (HAMA, seed 0: +431.0 on an AVX2 machine, -193.9 on an AVX-512 one)."""
+machine: a seed's run is the same on one machine, but CPUs round differently (ATen's vector
+kernels and the BLAS pick their code by CPU) and RL training is chaotic, so a seed that learns
+on one CPU may still be at its start on another after this budget (HAMA, seed 0: +431.0 on the
+machines this was first measured on, -193.9 on a later AVX-512 one, where it learns again with
+ATEN_CPU_CAPABILITY=default; seed 1 learns on both)."""
 BUDGET = {"sac": 160, "ddpg": 320, "dhcama": 320, "hama": 320, "variant-a": 320, "maddpg": 1280}
 """Training episodes (6 UAVs, 8 envs, d = 32) after which the method must beat its untrained self."""
 
