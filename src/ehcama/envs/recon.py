@@ -426,9 +426,9 @@ class ReconEnv:
 
     def _observe(self, uav_pos: Tensor, uav_vel: Tensor, pois: tuple[Tensor, Tensor, Tensor, Tensor]) -> tuple[tuple, Tensor, Tensor]:
         """The fields of :class:`ReconObs` but the PoIs' (``uav, obs_uav, obs_poi, comm, flat``) at
-        these positions, and the squared distances
-        ``(B, N, N)`` between UAVs and ``(B, N, n)`` from UAVs to PoIs. The diagonal is exactly
-        0, so every UAV is its own neighbour in both graphs."""
+        these positions, and the squared distances ``(B, N, N)`` between UAVs and ``(B, N, n)``
+        from UAVs to PoIs. The diagonal is exactly 0, so every UAV is its own neighbour in both
+        graphs."""
         c = self.config
         poi_pos, _, poi_x, poi_y = pois
         d_uu = pairwise_sq_dist(uav_pos, uav_pos)
