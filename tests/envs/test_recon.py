@@ -298,6 +298,11 @@ def test_connected_components_of_long_chains_numbered_at_random():
     assert torch.equal(connected_components(adj), expected)
 
 
+def test_connected_components_without_self_loops():
+    # the graphs of the env always have self-loops; a graph without them must not hang
+    assert torch.equal(connected_components(torch.zeros(2, 50, 50, dtype=torch.bool)), torch.arange(50).expand(2, 50))
+
+
 # ---------------------------------------------------------------------------- observations
 def test_graphs_have_self_loops_and_inclusive_ranges():
     env = make_env([[100, 100], [115, 100], [130, 100], [161, 100]], [[100, 115], [100, 116]])
@@ -443,6 +448,29 @@ def test_bad_actions_are_rejected(actions, message):
         env.step(actions)
     after = env.state_dict()  # a rejected step changes nothing
     assert all(torch.equal(after[key], value) for key, value in before.items())
+
+
+def test_finite_float64_actions_beyond_float32_are_clipped_not_rejected():
+    env = ReconEnv(ReconConfig(num_uavs=3, num_pois=5), seed=0)
+    env.reset()
+    _, reward, _, _ = env.step(torch.full((1, 3, 2), 1e300, dtype=torch.float64))
+    twin = ReconEnv(ReconConfig(num_uavs=3, num_pois=5), seed=0)
+    twin.reset()
+    assert torch.equal(twin.step(torch.ones(1, 3, 2))[1], reward)
+
+
+def test_a_bad_state_dict_changes_nothing():
+    env = ReconEnv(ReconConfig(num_uavs=3, num_pois=5, horizon=3), num_envs=4, seed=0)
+    env.reset()
+    env.step(torch.zeros(4, 3, 2))
+    before = env.state_dict()
+    bad = dict(before, t=torch.full((4,), 2), poi_cover_time=torch.zeros(1))  # t first, then a bad field
+    with pytest.raises(ValueError, match="poi_cover_time"):
+        env.load_state_dict(bad)
+    assert all(torch.equal(env.state_dict()[key], value) for key, value in before.items())
+    assert "episode" not in env.step(torch.zeros(4, 3, 2))[3]  # t = 2
+    assert "episode" in env.step(torch.zeros(4, 3, 2))[3]  # t = 3: the horizon still ends episodes
+    assert torch.equal(env.t, torch.zeros(4, dtype=torch.long))
 
 
 @pytest.mark.parametrize(

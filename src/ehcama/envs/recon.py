@@ -93,7 +93,9 @@ def _sv_round(labels: Tensor, non_edge: Tensor) -> tuple[Tensor, Tensor]:
     Returns the new labels and whether the given ones had already settled (every node's label
     equal to its neighbours': then nothing changed).
     """
-    low = (labels.unsqueeze(1) + non_edge).amin(-1)  # smallest label among the neighbours
+    # smallest label among the neighbours and oneself (oneself too, so that a graph given
+    # without self-loops still settles)
+    low = torch.minimum((labels.unsqueeze(1) + non_edge).amin(-1), labels)
     settled = torch.eq(low, labels).all()
     new = labels.scatter_reduce(1, labels.long(), low, "amin")  # the parent adopts it
     new = torch.minimum(new, low)
@@ -353,7 +355,13 @@ class ReconEnv:
         actions = torch.as_tensor(actions, device=self.device)
         if tuple(actions.shape) != want:
             raise ValueError(f"actions must have shape {want} (num_envs, num_uavs, 2), got {tuple(actions.shape)}")
-        return actions if actions.dtype == torch.float32 else actions.to(torch.float32)
+        if actions.dtype == torch.float32:
+            return actions
+        if actions.is_floating_point():
+            # clip in the given precision first: a finite float64 beyond float32's range is
+            # clipped like any other, not overflowed to inf (non-finite values stay so)
+            actions = torch.where(torch.isfinite(actions), actions.clamp(-1.0, 1.0), actions)
+        return actions.to(torch.float32)
 
     def step(self, actions: Tensor) -> tuple[ReconObs, Tensor, Tensor, dict[str, Any]]:
         """Advance every environment by one timeslot.
@@ -571,15 +579,22 @@ class ReconEnv:
         return out
 
     def load_state_dict(self, state: dict[str, Tensor]) -> None:
-        """Restore :meth:`state_dict` (same config and num_envs) and recompute the observation."""
+        """Restore :meth:`state_dict` (same config and num_envs) and recompute the observation.
+        Every field is checked before any is set, so a bad state changes nothing."""
+        values = {}
         for name in self._STATE_FIELDS:
             current = getattr(self, name)
             value = state.get(name)
             if not isinstance(value, Tensor) or value.shape != current.shape:
                 got = tuple(value.shape) if isinstance(value, Tensor) else type(value).__name__
                 raise ValueError(f"ReconEnv state {name!r} must have shape {tuple(current.shape)}, got {got}")
-            setattr(self, name, value.to(device=self.device, dtype=current.dtype).clone())
-        self.generator.set_state(state["generator"].cpu())
+            values[name] = value.to(device=self.device, dtype=current.dtype).clone()
+        generator = state.get("generator")
+        if not isinstance(generator, Tensor):
+            raise ValueError("ReconEnv state 'generator' must be the generator state tensor of state_dict()")
+        self.generator.set_state(generator.cpu())
+        for name, value in values.items():
+            setattr(self, name, value)
         self._t_max = int(self.t.max())
         self._obs = self._observe_now()
 
