@@ -14,7 +14,7 @@ from ehcama.envs import (
     jain_fairness,
     metrics_from_history,
 )
-from ehcama.envs.recon import same_component
+from ehcama.envs.recon import _reachable
 
 
 def make_env(uav_pos, poi_pos, uav_vel=None, **overrides) -> ReconEnv:
@@ -264,7 +264,7 @@ def test_connected_components_against_union_find():
         adj = torch.cdist(pts, pts) <= 25
         adj |= torch.eye(n, dtype=torch.bool)
         labels = connected_components(adj)
-        same = same_component(adj)
+        same = _reachable(adj.float()) > 0  # the closure of the small teams' sharing groups
         for b in range(4):
             parent = list(range(n))
 

@@ -61,9 +61,9 @@ def _mask(condition: Tensor) -> Tensor:
     """A bool ``condition`` to return from the step: itself, or, inside a graph compiled for the
     CPU, the same 0/1 values as uint8, which the step views as bool once the graph has returned.
 
-    Measured on an AVX-512 CPU with torch 2.13: inductor's vectorized store of a bool
-    tensor is some 30x slower than its float -> uint8 store of the same values, and a ``view`` to
-    bool inside the graph brings the slow store back."""
+    On an AVX-512 CPU with torch 2.13, inductor's vectorized store of a bool tensor is 30-40x
+    slower than its float -> uint8 store of the same values (``benchmarks/inductor_costs.py``),
+    and a ``view`` to bool inside the graph brings the slow store back."""
     if torch.compiler.is_compiling() and condition.device.type == "cpu":
         return torch.where(condition, 1.0, 0.0).to(torch.uint8)
     return condition
@@ -89,7 +89,8 @@ def _sv_round(labels: Tensor, non_edge: Tensor) -> tuple[Tensor, Tensor]:
     is an addition. Every round keeps both invariants and lowers the label of any node with a
     lower-labelled neighbour, so rounds until nothing changes give each component its smallest
     index. Their number grows with the log of the component diameter: labels settle after 4
-    rounds on a random 100-UAV swarm and after 7 on a 1000-node path numbered at random.
+    rounds on random 100-UAV swarms and after 7 on a 1000-node path numbered at random
+    (``benchmarks/labelling_rounds.py``).
     Returns the new labels and whether the given ones had already settled (every node's label
     equal to its neighbours': then nothing changed).
     """
@@ -114,21 +115,18 @@ def _labels_from(non_edge: Tensor, rounds: int) -> tuple[Tensor, Tensor]:
     """Float labels after ``rounds`` rounds from the identity, and whether they are final
     (settled before the last round)."""
     batch, n = non_edge.shape[:2]
-    labels = torch.arange(n, dtype=non_edge.dtype, device=non_edge.device).expand(batch, n)
-    settled = torch.zeros((), dtype=torch.bool, device=non_edge.device)
-    for _ in range(rounds):
+    labels, settled = _sv_round(torch.arange(n, dtype=non_edge.dtype, device=non_edge.device).expand(batch, n), non_edge)
+    for _ in range(rounds - 1):
         labels, settled = _sv_round(labels, non_edge)
     return labels, settled
 
 
 def _components(non_edge: Tensor) -> Tensor:
     """Final float labels: rounds until they settle (one host sync per round)."""
-    batch, n = non_edge.shape[:2]
-    labels = torch.arange(n, dtype=non_edge.dtype, device=non_edge.device).expand(batch, n)
-    while True:
+    labels, settled = _labels_from(non_edge, 1)
+    while not bool(settled):
         labels, settled = _sv_round(labels, non_edge)
-        if bool(settled):
-            return labels
+    return labels
 
 
 def connected_components(adj: Tensor) -> Tensor:
@@ -153,15 +151,6 @@ def _reachable(link: Tensor) -> Tensor:
 
 
 _CLOSURE_MAX_N = 48  # sharing groups by the closure up to this team size, by the labelling above
-
-
-def same_component(adj: Tensor) -> Tensor:
-    """``(B, N, N)`` bool: nodes i and j lie in the same connected component of ``adj``, by the
-    closure for N <= 48 and the labelling above (both exact)."""
-    if adj.shape[-1] <= _CLOSURE_MAX_N:
-        return _reachable(adj.float()) > 0
-    labels = connected_components(adj)
-    return labels.unsqueeze(2) == labels.unsqueeze(1)
 
 
 class ReconEnv:
@@ -225,13 +214,12 @@ class ReconEnv:
         self.coverage_sum = torch.zeros(B, **f)  # sum_t n_C(t) / n
         self.energy_sum = torch.zeros(B, **f)  # sum_t mean_i E_i(t)
         self.return_sum = torch.zeros(B, **f)  # sum_t mean_i r_i(t)
-        self._eye = torch.eye(N, dtype=torch.bool, device=self.device)
         scale = [1 / self.config.area] * 2 + [1 / self.config.v_max] * 2
         self._state_scale = torch.tensor(scale, device=self.device)
         self._poi_cache: tuple[Tensor, tuple[Tensor, Tensor, Tensor, Tensor]] | None = None
         self._t_max = 0  # max(t) over the envs, kept on the host
         self.eager_redos = 0  # compiled steps redone eagerly (labels not settled in the fixed rounds)
-        self._not_eye = ~self._eye
+        self._not_eye = ~torch.eye(N, dtype=torch.bool, device=self.device)
         self._not_eye_f = self._not_eye.float()
         self._obs: ReconObs | None = None
 
@@ -444,7 +432,8 @@ class ReconEnv:
         obs_uav, obs_poi = _within(d_uu, c.obs_range**2), _within(d_up, c.obs_range**2)
         comm = _within(d_uu, c.comm_range**2)
         uav = torch.cat([uav_pos, uav_vel], dim=-1).mul_(self._state_scale)
-        flat = self._flat(uav_pos, uav_vel, poi_pos, d_uu, d_up) if self.obs_mode != "graph" else None
+        # .bool() is the mask itself in the eager step and fuses into the loops of a compiled one
+        flat = self._flat(uav_pos, uav_vel, poi_pos, d_uu, d_up, obs_uav.bool() & self._not_eye, obs_poi.bool()) if self.obs_mode != "graph" else None
         return (uav, obs_uav, obs_poi, comm, flat), d_uu, d_up
 
     def _score(self, comm: Tensor, cover_mask: Tensor, energy: Tensor, penalty: Tensor) -> tuple[Tensor, Tensor, Tensor]:
@@ -527,7 +516,7 @@ class ReconEnv:
         p0 = u0 + 5 * c.flat_uavs
         return {"own": (0, 4), "uavs": (u0, p0), "pois": (p0, p0 + 3 * c.flat_pois)}
 
-    def _flat(self, uav_pos: Tensor, uav_vel: Tensor, poi_pos: Tensor, d_uu: Tensor, d_up: Tensor) -> Tensor:
+    def _flat(self, uav_pos: Tensor, uav_vel: Tensor, poi_pos: Tensor, d_uu: Tensor, d_up: Tensor, obs_others: Tensor, obs_poi: Tensor) -> Tensor:
         """Flat vector ``(B, N, F)``: own state (pos / area, vel / v_max); then up to
         ``flat_uavs`` observed UAVs nearest first as (present, rel pos / obs_range,
         vel / v_max); then up to ``flat_pois`` observed PoIs as (present, rel pos / obs_range);
@@ -557,9 +546,9 @@ class ReconEnv:
             return slot.reshape(B, N, -1)
 
         if c.flat_uavs:
-            parts.append(nearest(d_uu, (d_uu <= c.obs_range**2) & self._not_eye, c.flat_uavs, uav_pos, uav_vel / c.v_max))
+            parts.append(nearest(d_uu, obs_others, c.flat_uavs, uav_pos, uav_vel / c.v_max))
         if c.flat_pois:
-            parts.append(nearest(d_up, d_up <= c.obs_range**2, c.flat_pois, poi_pos, None))
+            parts.append(nearest(d_up, obs_poi, c.flat_pois, poi_pos, None))
         return torch.cat(parts, dim=-1)
 
     # ------------------------------------------------------------------ helpers
