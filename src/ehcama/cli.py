@@ -166,7 +166,8 @@ _TABLE_COLUMNS = (("entropy", "E"), ("hgat", "H"), ("sharing", "S"), ("recurrent
 def methods(as_json: bool) -> None:
     """The registered methods: Table 1 of the paper (read off the registry) and how each differs.
 
-    Columns: E entropy term, H HGAT encoder, S parameter sharing, R recurrent, C communication.
+    Columns: E entropy term, H HGAT encoder, S parameter sharing, R recurrent, C communication,
+    and which policy gives a' in the critic target (target_actor or current_policy; - on-policy).
     """
     from ehcama.algos import METHODS
 
@@ -175,11 +176,11 @@ def methods(as_json: bool) -> None:
         click.echo(json.dumps(rows))
         return
     width = max(len("method"), *(len(name) for name in rows)) + 2
-    header = f"{'method':<{width}}{'policy':<15}" + "".join(f"{short:<5}" for _, short in _TABLE_COLUMNS)
+    header = f"{'method':<{width}}{'policy':<15}" + "".join(f"{short:<5}" for _, short in _TABLE_COLUMNS) + "critic target"
     lines = [header.rstrip()]
     for name, row in rows.items():
         flags = "".join(f"{'yes' if row[key] else '-':<5}" for key, _ in _TABLE_COLUMNS)
-        lines.append(f"{name:<{width}}{row['policy']:<15}{flags}".rstrip())
+        lines.append(f"{name:<{width}}{row['policy']:<15}{flags}{row['critic_target'] or '-'}".rstrip())
     lines.append("")
     lines += [f"{name}: {spec.summary}" for name, spec in METHODS.items()]
     click.echo("\n".join(lines))

@@ -162,7 +162,8 @@ def test_no_replay_no_targets_and_one_update_per_rollout(tmp_path):
 def test_variant_b_parts_and_table_1_row(capsys):
     spec = METHODS["variant-b"]
     assert (spec.encoder, spec.recurrent, spec.communication, spec.policy, spec.learner) == ("hgat", True, True, "gaussian", "a2c")
-    row = {"policy": "stochastic", "entropy": False, "hgat": True, "sharing": True, "recurrent": True, "communication": True}
+    row = {"policy": "stochastic", "entropy": False, "hgat": True, "sharing": True, "recurrent": True, "communication": True,
+           "critic_target": None}
     assert spec.table_row() == row
     assert main(["methods", "--json"]) == 0
     assert json.loads(capsys.readouterr().out)["variant-b"] == row

@@ -185,7 +185,7 @@ def test_registry_entry_is_table_1s_maddpg_row():
     spec = METHODS["maddpg"]
     assert spec.table_row() == {
         "policy": "deterministic", "entropy": False, "hgat": False, "sharing": False,
-        "recurrent": False, "communication": False,
+        "recurrent": False, "communication": False, "critic_target": "target_actor",
     }  # fmt: skip
     assert (spec.learner, spec.encoder, spec.critic_sees_actions) == ("maddpg", "flat", False)
     with pytest.raises(ValueError, match="sharing=False"):

@@ -50,22 +50,29 @@ def test_each_loss_reaches_only_its_own_parameters(tmp_path, adaptive):
     assert all(not p.requires_grad for p in learner.target_critics.parameters())
 
 
-@pytest.mark.parametrize("method", ["ehcama", "variant-a"])
-def test_critic_target_matches_the_formula(tmp_path, method):
+@pytest.mark.parametrize(("method", "next_policy"), [("ehcama", "target"), ("variant-a", "target"), ("sac", "current")])
+def test_critic_target_matches_the_formula(tmp_path, method, next_policy):
     trainer = collected_trainer(tmp_path, method=method)
     learner: MaxEntropyLearner = trainer.learner  # type: ignore[assignment]
+    # move the actor away from its target copy, so that the two targets differ
+    with torch.no_grad():
+        for p in learner.actor.parameters():
+            p.add_(0.3 * torch.randn(p.shape, generator=torch.Generator().manual_seed(p.numel())))
+    assert learner.spec.critic_target == ("target_actor" if next_policy == "target" else "current_policy")
     batch = trainer.buffer.sample(4, generator=torch.Generator().manual_seed(0))
     y = learner.critic_target(batch, torch.Generator().manual_seed(5))
-    # by hand: a' ~ pi'(o', h'), y = r + gamma * (min(Q1', Q2') - alpha * log pi'(a'))
+    # by hand: a' ~ p(o', h') with p = pi' (EHCAMA's target actor) or pi (SAC's current policy),
+    # y = r + gamma * (min(Q1', Q2') - alpha * log p(a'))
     gen = torch.Generator().manual_seed(5)
-    out = learner.target_actor(batch.next_obs, batch.next_hidden["actor"])
+    policy = learner.target_actor if next_policy == "target" else learner.actor
+    out = policy(batch.next_obs, batch.next_hidden["actor"])
     eps = torch.randn(out.mu.shape, generator=gen)
     u = out.mu + out.log_std.exp() * eps
     a = torch.tanh(u)
     normal = torch.distributions.Normal(out.mu, out.log_std.exp())
     logp = (normal.log_prob(u) - torch.log(1 - a.square() + 1e-12)).sum(-1)
-    q1 = learner.target_critics[0](batch.next_obs, a, batch.next_hidden["critic1"])[0]
-    q2 = learner.target_critics[1](batch.next_obs, a, batch.next_hidden["critic2"])[0]
+    q1 = learner.target_critics[0](batch.next_obs, a, batch.next_hidden.get("critic1"))[0]
+    q2 = learner.target_critics[1](batch.next_obs, a, batch.next_hidden.get("critic2"))[0]
     alpha = 0.0 if method == "variant-a" else trainer.cfg.alpha
     expected = batch.reward + trainer.cfg.gamma * (torch.minimum(q1, q2) - alpha * logp)
     torch.testing.assert_close(y, expected, atol=2e-3, rtol=1e-4)

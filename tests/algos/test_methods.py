@@ -12,7 +12,7 @@ import torch
 from test_maxent import collected_trainer
 
 from ehcama.agent import load_learner
-from ehcama.algos import METHODS, build_learner
+from ehcama.algos import METHODS, build_learner, register
 from ehcama.algos.a2c import ValueNetwork
 from ehcama.cli import main
 from ehcama.config import preset
@@ -30,14 +30,17 @@ Q_CRITICS = sorted(m for m, s in METHODS.items() if s.learner != "a2c")
 
 # Table 1 of SPEC section 3, written out (policy, E, H, S, R, C)
 TABLE_1 = {
-    "ehcama": ("stochastic", True, True, True, True, True),
-    "dhcama": ("deterministic", False, True, True, True, True),
-    "ddpg": ("deterministic", False, False, True, False, False),
-    "sac": ("stochastic", True, False, True, False, False),
-    "hama": ("deterministic", False, True, True, False, False),
-    "variant-a": ("stochastic", False, True, True, True, True),
+    "ehcama": ("stochastic", True, True, True, True, True, "target_actor"),
+    "dhcama": ("deterministic", False, True, True, True, True, "target_actor"),
+    "ddpg": ("deterministic", False, False, True, False, False, "target_actor"),
+    "sac": ("stochastic", True, False, True, False, False, "current_policy"),
+    "hama": ("deterministic", False, True, True, False, False, "target_actor"),
+    "variant-a": ("stochastic", False, True, True, True, True, "target_actor"),
 }
-COLUMNS = ("policy", "entropy", "hgat", "sharing", "recurrent", "communication")
+"""Table 1's flags, and the policy of each method's critic target (EHCAMA's paper: the target
+actor; Haarnoja et al.'s SAC: the current policy)."""
+COLUMNS = ("policy", "entropy", "hgat", "sharing", "recurrent", "communication", "critic_target")
+FLAGS = COLUMNS[1:-1]
 
 
 def learner_and_obs(method, num_envs=2):
@@ -278,9 +281,18 @@ def test_methods_table_lists_every_method_with_its_summary(capsys):
     assert main(["methods"]) == 0
     out = capsys.readouterr().out
     lines = out.splitlines()
-    assert lines[0].split() == ["method", "policy", "E", "H", "S", "R", "C"]
+    assert lines[0].split() == ["method", "policy", "E", "H", "S", "R", "C", "critic", "target"]
     for name, spec in METHODS.items():
         row = next(line for line in lines if line.split()[:1] == [name])
-        expected = [name, spec.table_row()["policy"], *("yes" if spec.table_row()[c] else "-" for c in COLUMNS[1:])]
+        table = spec.table_row()
+        expected = [name, table["policy"], *("yes" if table[c] else "-" for c in FLAGS), table["critic_target"] or "-"]
         assert row.split() == expected
         assert spec.summary and f"{name}: {spec.summary}" in lines
+
+
+def test_critic_target_is_checked_at_registration():
+    with pytest.raises(ValueError, match="critic_target must be 'target_actor', 'current_policy'"):
+        register(replace(METHODS["sac"], name="sac-bad", critic_target="bogus"))  # type: ignore[arg-type]
+    with pytest.raises(ValueError, match="on-policy learner has no critic target"):
+        register(replace(METHODS["variant-b"], name="variant-b-bad", critic_target="target_actor"))
+    assert "sac-bad" not in METHODS and "variant-b-bad" not in METHODS

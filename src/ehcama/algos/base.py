@@ -128,6 +128,12 @@ class Learner(nn.Module):
         return action, new
 
     # ------------------------------------------------------------------ critics
+    @property
+    def next_actor(self) -> Actor:
+        """The policy that gives ``a'`` in the critic target (``MethodSpec.critic_target``): the
+        target actor, or the current actor (SAC); the target critics evaluate it either way."""
+        return self.actor if self.spec.critic_target == "current_policy" else self.target_actor
+
     def critic_extra(self, joint_action: Tensor) -> Tensor | None:
         """What the critics' encoder sees besides the observation: the actions of all UAVs
         ``(b, N, A)`` when the spec's critic sees the observed UAVs' actions, else None."""

@@ -41,10 +41,11 @@ class DeterministicLearner(Learner):
         return gaussian_exploration(action, self.cfg.exploration_noise, generator)
 
     def critic_target(self, batch: ReplayBatch) -> Tensor:
-        """``y = r + gamma * Q'(o', mu'(o', h'^pi), h'^Q)``, ``(b, N)``."""
+        """``y = r + gamma * Q'(o', mu'(o', h'^pi), h'^Q)``, ``(b, N)`` (``mu'``: :attr:`next_actor`,
+        the target actor for every registered method)."""
         with torch.no_grad():
             nh = batch.next_hidden
-            next_action = self.target_actor.act(batch.next_obs, nh["actor"])[0]
+            next_action = self.next_actor.act(batch.next_obs, nh["actor"])[0]
             return batch.reward + self.cfg.gamma * self.target_q(batch.next_obs, next_action, nh)
 
     def losses(self, batch: ReplayBatch, generator: torch.Generator | None) -> tuple[dict[str, Tensor], dict[str, float]]:

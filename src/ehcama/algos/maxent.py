@@ -2,9 +2,11 @@
 
 - Soft value ``V = min_c Q_c(o, m, a, h^Qc) - alpha * log pi(a | o, m, h^pi)``.
 - Critic loss: for each twin critic, the mean over UAVs and timeslots of ``(y - Q_c)^2`` with
-  ``y = r + gamma * V'(o', m', a')``, ``a' ~ pi'`` (the target actor, as in the paper) and
-  ``V'`` from the target critics at the stored next hidden states ``h'``. The horizon
-  truncates, so ``y`` always bootstraps.
+  ``y = r + gamma * V'(o', m', a')`` and ``V'`` from the target critics at the stored next
+  hidden states ``h'``. ``a'`` and ``log pi(a' | o')`` come from the policy that
+  ``MethodSpec.critic_target`` names: the target actor ``pi'`` (EHCAMA and Variant A, as the
+  EHCAMA paper writes) or the current policy ``pi`` (the SAC baseline: Haarnoja et al.'s SAC).
+  The horizon truncates, so ``y`` always bootstraps.
 - Actor loss: ``-V`` with the reparameterised sample (critics frozen).
 - Temperature: fixed (paper: 2.5), or learned toward a target entropy (the paper's future work)
   with ``alpha_loss = -log_alpha * (log pi + target_entropy)``.
@@ -51,10 +53,11 @@ class MaxEntropyLearner(Learner):
         return groups
 
     def critic_target(self, batch: ReplayBatch, generator: torch.Generator | None) -> Tensor:
-        """``y = r + gamma * (min_c Q'_c(o', a') - alpha * log pi'(a' | o'))``, ``(b, N)``."""
+        """``y = r + gamma * (min_c Q'_c(o', a') - alpha * log p(a' | o'))``, ``(b, N)``, with
+        ``a' ~ p`` and ``p`` the target actor or the current policy (:attr:`next_actor`)."""
         with torch.no_grad():
             nh = batch.next_hidden
-            next_action, next_logp, _ = self.target_actor.act(batch.next_obs, nh["actor"], generator=generator)
+            next_action, next_logp, _ = self.next_actor.act(batch.next_obs, nh["actor"], generator=generator)
             assert next_logp is not None
             v_next = self.target_q(batch.next_obs, next_action, nh) - self.alpha * next_logp
             return batch.reward + self.cfg.gamma * v_next

@@ -12,6 +12,7 @@ from typing import Literal
 EncoderKind = Literal["hgat", "flat"]
 PolicyKind = Literal["gaussian", "deterministic"]
 LearnerKind = Literal["maxent", "ddpg", "a2c", "maddpg"]
+CriticTarget = Literal["target_actor", "current_policy"]
 
 
 @dataclass(frozen=True)
@@ -33,6 +34,12 @@ class MethodSpec:
         critic_sees_actions: the critic's graph encoder also sees the actions of the UAVs each
             UAV observes (HAMA): every UAV's action is appended to its local state, so a UAV's
             critic attends over its observed neighbours' actions (hgat only).
+        critic_target: which policy gives the next action ``a'`` (and, with an entropy term,
+            ``log pi(a' | o')``) in the critic target of an off-policy learner:
+            ``"target_actor"`` (the slowly moving copy: the EHCAMA paper's ``a' ~ pi'``, and
+            DDPG's and MADDPG's ``mu'``) or ``"current_policy"`` (Haarnoja et al.'s SAC:
+            ``a' ~ pi(.|o')`` with the current actor; only the critics have target copies in
+            their use). None for on-policy learners, which have no such target.
         summary: one line on how it differs from EHCAMA.
     """
 
@@ -45,6 +52,7 @@ class MethodSpec:
     sharing: bool = True
     alpha: float | None = None
     critic_sees_actions: bool = False
+    critic_target: CriticTarget | None = "target_actor"
     summary: str = ""
 
     @property
@@ -70,6 +78,7 @@ class MethodSpec:
             "sharing": self.sharing,
             "recurrent": self.recurrent,
             "communication": self.communication,
+            "critic_target": self.critic_target,
         }
 
 
@@ -88,6 +97,10 @@ def register(spec: MethodSpec) -> MethodSpec:
         # the communication layer would hand a UAV's own action back to it through its
         # neighbours' messages, a path the actor loss does not detach
         raise ValueError(f"method {spec.name!r}: critic_sees_actions needs communication=False")
+    on_policy = spec.learner == "a2c"
+    if spec.critic_target not in ((None,) if on_policy else ("target_actor", "current_policy")):
+        accepted = "None (an on-policy learner has no critic target)" if on_policy else "'target_actor', 'current_policy'"
+        raise ValueError(f"method {spec.name!r}: critic_target must be {accepted}, got {spec.critic_target!r}")
     METHODS[spec.name] = spec
     return spec
 
@@ -120,7 +133,9 @@ register(MethodSpec(
 ))  # fmt: skip
 register(MethodSpec(
     name="sac", encoder="flat", recurrent=False, communication=False, policy="gaussian", learner="maxent",
-    summary="SAC: shared MLP actor and twin critics on the flat observation vector, alpha from the config",
+    critic_target="current_policy",
+    summary="SAC (Haarnoja et al.): shared MLP actor and twin critics on the flat observation vector, alpha from "
+            "the config, a' sampled from the current policy in the critic target",
 ))  # fmt: skip
 register(MethodSpec(
     name="hama", encoder="hgat", recurrent=False, communication=False, policy="deterministic", learner="ddpg",
@@ -130,6 +145,7 @@ register(MethodSpec(
 ))  # fmt: skip
 register(MethodSpec(
     name="variant-b", encoder="hgat", recurrent=True, communication=True, policy="gaussian", learner="a2c",
+    critic_target=None,
     summary="EHCAMA's backbone and squashed-Gaussian actor trained on-policy: advantage actor-critic "
             "with GAE and a state-value critic, no replay, no target networks, no entropy term",
 ))  # fmt: skip
