@@ -1,7 +1,8 @@
 """On-policy rollout storage: the last ``rollout_length`` timeslots of every collection env.
 
 The on-policy counterpart of :mod:`ehcama.buffer` (Variant B, SPEC section 3). Each timeslot
-keeps ``(s, h, a, r, done, s', h')`` of all UAVs of every env, where ``h`` holds the hidden
+keeps ``(s, h, a, u, r, done, s', h')`` of all UAVs of every env (``u`` the pre-tanh sample of
+the action ``a = tanh(u)``, so that the update recomputes its exact density), where ``h`` holds the hidden
 states (actor and critics) that the step was taken with and ``s'``, ``h'`` what follows it
 *within the episode*: at an episode end ``s'`` is the env's ``info["final_obs"]`` and ``h'`` the
 hidden state before the reset, so a bootstrap never reaches into the next episode. Hidden states
@@ -34,6 +35,7 @@ class RolloutBatch:
         obs: observations ``s`` with ``T * B`` rows.
         hidden: ``{name: (T * B, N, H)}`` hidden states the actions were taken with.
         action: ``(T * B, N, A)`` the actions taken.
+        pre_tanh: ``(T * B, N, A)`` their pre-tanh samples ``u`` (``action = tanh(u)``).
         next_obs: ``s'`` with ``T * B`` rows (the final observation where the episode ended).
         next_hidden: ``{name: (T * B, N, H)}`` hidden states after the step (before any reset).
         reward: ``(T, B, N)``.
@@ -44,6 +46,7 @@ class RolloutBatch:
     obs: ReconObs
     hidden: dict[str, Tensor]
     action: Tensor
+    pre_tanh: Tensor
     next_obs: ReconObs
     next_hidden: dict[str, Tensor]
     reward: Tensor
@@ -93,6 +96,7 @@ class Rollout:
         obs: ReconObs,
         hidden: Mapping[str, Tensor],
         action: Tensor,
+        pre_tanh: Tensor,
         reward: Tensor,
         done: Tensor,
         next_obs: ReconObs,
@@ -103,9 +107,10 @@ class Rollout:
             raise RuntimeError(f"the rollout holds {self.length} timeslots already: update and clear it first")
         b = reward.shape[0]
         assert done.shape == (b,) and action.shape[:2] == reward.shape and next_obs.batch_size == obs.batch_size == b
+        assert pre_tanh.shape == action.shape
         self.steps.append({
             "obs": obs, "hidden": {k: v.detach().float() for k, v in hidden.items()}, "action": action.detach(),
-            "reward": reward, "done": done.bool(), "next_obs": next_obs,
+            "pre_tanh": pre_tanh.detach(), "reward": reward, "done": done.bool(), "next_obs": next_obs,
             "next_hidden": {k: v.detach().float() for k, v in next_hidden.items()},
         })  # fmt: skip
 
@@ -121,6 +126,7 @@ class Rollout:
             obs=_cat_obs([x["obs"] for x in s]),
             hidden={k: torch.cat([x["hidden"][k] for x in s]) for k in s[0]["hidden"]},
             action=torch.cat([x["action"] for x in s]),
+            pre_tanh=torch.cat([x["pre_tanh"] for x in s]),
             next_obs=_cat_obs([x["next_obs"] for x in s]),
             next_hidden={k: torch.cat([x["next_hidden"][k] for x in s]) for k in s[0]["next_hidden"]},
             reward=torch.stack([x["reward"] for x in s]),

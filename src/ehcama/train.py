@@ -187,7 +187,10 @@ class Trainer:
         """
         cfg = self.cfg
         obs, hidden = self._obs, self._hidden
-        action, new_hidden = self.learner.collect(obs, hidden, self.act_gen)
+        if self.buffer is None:
+            action, pre_tanh, new_hidden = self.learner.collect_rollout(obs, hidden, self.act_gen)
+        else:
+            action, new_hidden = self.learner.collect(obs, hidden, self.act_gen)
         self._obs, reward, done, info = self.env.step(action)
         ended = bool(done.any())
         fresh = done.view(-1, 1, 1)
@@ -196,7 +199,7 @@ class Trainer:
         if self.buffer is None:
             assert self.rollout is not None
             next_obs = info["final_obs"].where(done, self._obs) if ended else self._obs
-            self.rollout.add(obs, hidden, action, reward, done, next_obs, new_hidden)
+            self.rollout.add(obs, hidden, action, pre_tanh, reward, done, next_obs, new_hidden)
             if self.rollout.full:
                 self.update(self.rollout.batch())
                 self.rollout.clear()

@@ -226,3 +226,53 @@ def test_variant_b_learns_beyond_its_untrained_self_and_random(tmp_path):
     random_return = run_episodes(make_policy("random", seed=0), cfg.env, 32, seed=result["eval_seed"])["return"].mean()
     assert after > before + 150, (before, after)
     assert after > random_return + 100, (after, random_return)
+
+
+def test_saturated_actions_keep_the_behaviour_density(tmp_path):
+    """The update's log pi of a stored action is the density it was sampled with, even where
+    ``tanh(u)`` rounds to +-1 (inverting the action with atanh clamps ``u`` to 7.25)."""
+    trainer = Trainer(smoke(rollout_length=10), tmp_path / "run", progress=False)
+    learner: AdvantageActorCritic = trainer.learner  # type: ignore[assignment]
+    with torch.no_grad():
+        learner.actor.head.mu.bias.fill_(12.0)  # pre-tanh means far in the saturated range
+    recorded = []
+    real_sample = learner.actor.sample
+
+    def sample(*args, **kwargs):
+        out = real_sample(*args, **kwargs)
+        recorded.append(out[1])
+        return out
+
+    learner.actor.sample = sample  # type: ignore[method-assign]
+    trainer.start_collection()
+    for _ in range(6):  # fewer than rollout_length: no update, the rollout holds them all
+        trainer.step()
+    batch = trainer.rollout.batch()
+    behaviour = torch.cat(recorded)
+    assert (batch.action.abs() == 1.0).float().mean() > 0.5  # saturated in float32
+    torch.testing.assert_close(torch.tanh(batch.pre_tanh), batch.action)
+    exact = learner.actor.log_prob(batch.obs, batch.hidden["actor"], pre_tanh=batch.pre_tanh)[0]
+    torch.testing.assert_close(exact, behaviour, atol=1e-4, rtol=1e-5)
+    inverted = learner.actor.log_prob(batch.obs, batch.hidden["actor"], action=batch.action)[0]
+    assert (inverted - behaviour).abs().max() > 2.0  # what atanh(clamp(a)) would have used
+    # the loss uses the exact density
+    losses, _ = learner.losses(batch)
+    _, adv, _ = learner.advantages(batch)
+    norm = (adv - adv.mean()) / (adv.std() + 1e-8)
+    expected = -(behaviour.view_as(adv) * norm).mean()
+    torch.testing.assert_close(losses["actor"], expected, atol=1e-4, rtol=1e-4)
+
+
+def test_gradient_of_a_saturated_log_probability_points_to_its_sample():
+    """d log pi / d mu = (u - mu) / sigma^2 at mu = 10, u = 10.5 (tanh(u) == 1 in float32):
+    +0.5 from the pre-tanh sample; the atanh inversion gives -2.75, the wrong sign."""
+    from ehcama.nn import squashed_gaussian_log_prob, squashed_gaussian_log_prob_of_pre_tanh
+
+    mu = torch.tensor([[10.0, 10.0]], requires_grad=True)
+    log_std = torch.zeros(1, 2)
+    u = torch.tensor([[10.5, 10.5]])
+    assert torch.equal(torch.tanh(u), torch.ones(1, 2))
+    (grad,) = torch.autograd.grad(squashed_gaussian_log_prob_of_pre_tanh(mu, log_std, u).sum(), mu)
+    torch.testing.assert_close(grad, torch.full((1, 2), 0.5))
+    (wrong,) = torch.autograd.grad(squashed_gaussian_log_prob(mu, log_std, torch.tanh(u)).sum(), mu)
+    assert (wrong < -2.7).all()

@@ -18,7 +18,12 @@ squashed-Gaussian actor, with a **state-value** critic ``V(o, m, h^V)`` on the s
 - Recurrence without backpropagation through time: collection stores the (detached) hidden
   states each timeslot was acted on, as EHCAMA's replay does, and the update recomputes the
   log-probabilities and values from them in one batched forward over the ``T * B`` timeslots.
-  With one update per rollout these are exactly the behaviour policy's log-probabilities.
+  The rollout also stores each action's pre-tanh sample ``u`` (``a = tanh(u)``), and the
+  log-probability is the density of ``u`` with the tanh correction: inverting the stored action
+  with ``atanh`` would clamp every saturated action (``|u| > 7.25``, and ``tanh(u)`` is exactly 1
+  in float32 above about 9), off by nats and with gradients of the wrong sign. With one update
+  per rollout these are exactly the behaviour policy's log-probabilities (up to the float
+  rounding of a forward over ``T * B`` rows instead of ``B``).
 """
 
 from __future__ import annotations
@@ -130,11 +135,17 @@ class AdvantageActorCritic(Learner):
         return self.critics[0]  # type: ignore[return-value]
 
     @torch.no_grad()
-    def collect(self, obs: ReconObs, hidden: Hidden, generator: torch.Generator | None) -> tuple[Tensor, Hidden]:
-        """Sampled actions and the next hidden states of the actor and the value network."""
-        action, _, h_actor = self.actor.act(obs, hidden["actor"], deterministic=False, generator=generator)
+    def collect_rollout(self, obs: ReconObs, hidden: Hidden, generator: torch.Generator | None) -> tuple[Tensor, Tensor, Hidden]:
+        """Sampled actions, their pre-tanh samples ``u`` (the rollout stores them: see
+        :meth:`losses`) and the next hidden states of the actor and the value network."""
+        action, _, pre_tanh, h_actor = self.actor.sample(obs, hidden["actor"], generator=generator)
         h_value = self.value(obs, hidden["critic1"])[1] if self.value.hidden_size else hidden["critic1"]
-        return action, {"actor": h_actor, "critic1": h_value}
+        return action, pre_tanh, {"actor": h_actor, "critic1": h_value}
+
+    def collect(self, obs: ReconObs, hidden: Hidden, generator: torch.Generator | None) -> tuple[Tensor, Hidden]:
+        """Sampled actions and the next hidden states (:meth:`collect_rollout` without ``u``)."""
+        action, _, new = self.collect_rollout(obs, hidden, generator)
+        return action, new
 
     def advantages(self, batch: RolloutBatch) -> tuple[Tensor, Tensor, Tensor]:
         """``(V(s_t, h_t) with grad, GAE advantages, returns)``, each ``(T, B, N)``, from one
@@ -149,7 +160,7 @@ class AdvantageActorCritic(Learner):
     def losses(self, batch: RolloutBatch, generator: torch.Generator | None = None) -> tuple[dict[str, Tensor], dict[str, float]]:  # type: ignore[override]
         """Policy and value losses of one rollout (``generator`` is unused: nothing is sampled)."""
         value, adv, ret = self.advantages(batch)
-        logp = self.actor.log_prob(batch.obs, batch.hidden["actor"], batch.action)[0].view_as(adv)
+        logp = self.actor.log_prob(batch.obs, batch.hidden["actor"], pre_tanh=batch.pre_tanh)[0].view_as(adv)
         norm = (adv - adv.mean()) / (adv.std() + 1e-8) if adv.numel() > 1 else adv - adv.mean()
         actor_loss = -(logp * norm).mean()
         critic_loss = (value - ret).square().mean()

@@ -127,6 +127,11 @@ class Learner(nn.Module):
                 new[key] = hidden[key]
         return action, new
 
+    def collect_rollout(self, obs: ReconObs, hidden: Hidden, generator: torch.Generator | None) -> tuple[Tensor, Tensor, Hidden]:
+        """On-policy learners: ``(action, pre-tanh sample u, next hidden states)`` for a rollout,
+        which stores ``u`` so that the update recomputes exactly the behaviour policy's density."""
+        raise NotImplementedError(f"method {self.spec.name!r} learns off-policy: it collects into the replay")
+
     # ------------------------------------------------------------------ critics
     @property
     def next_actor(self) -> Actor:

@@ -9,6 +9,8 @@ from ehcama.nn.heads import (
     gaussian_exploration,
     squashed_gaussian_distribution,
     squashed_gaussian_log_prob,
+    squashed_gaussian_log_prob_of_pre_tanh,
+    squashed_gaussian_rsample,
     squashed_gaussian_sample,
     tanh_log_det_jacobian,
 )
@@ -35,6 +37,8 @@ __all__ = [
     "reset_hidden",
     "squashed_gaussian_distribution",
     "squashed_gaussian_log_prob",
+    "squashed_gaussian_log_prob_of_pre_tanh",
+    "squashed_gaussian_rsample",
     "squashed_gaussian_sample",
     "tanh_log_det_jacobian",
 ]

@@ -35,13 +35,13 @@ def squashed_gaussian_distribution(mu: Tensor, log_std: Tensor) -> TransformedDi
     return TransformedDistribution(Normal(mu, log_std.exp()), [TanhTransform(cache_size=1)])
 
 
-def squashed_gaussian_sample(
+def squashed_gaussian_rsample(
     mu: Tensor,
     log_std: Tensor,
     deterministic: bool = False,
     generator: torch.Generator | None = None,
-) -> tuple[Tensor, Tensor]:
-    """Reparameterised sample ``a = tanh(mu + std * eps)`` and its log-density.
+) -> tuple[Tensor, Tensor, Tensor]:
+    """Reparameterised sample ``a = tanh(u)``, ``u = mu + std * eps``, its log-density and ``u``.
 
     ``eps`` is drawn with ``torch.randn(generator=generator)`` (the global RNG when ``generator``
     is None) so that sampling is reproducible per stream; the log-density is the closed form
@@ -56,7 +56,8 @@ def squashed_gaussian_sample(
         generator: Optional RNG for ``eps``.
 
     Returns:
-        ``(action (..., A) in [-1, 1], log_prob (...,))``.
+        ``(action (..., A) in [-1, 1], log_prob (...,), u (..., A))``; ``u`` is what
+        :func:`squashed_gaussian_log_prob_of_pre_tanh` needs to recompute the exact density.
     """
     if deterministic:
         u = mu
@@ -66,13 +67,47 @@ def squashed_gaussian_sample(
         u = mu + log_std.exp() * eps
         log_normal = -0.5 * eps.square() - log_std - _LOG_SQRT_2PI
     log_prob = (log_normal - tanh_log_det_jacobian(u)).sum(dim=-1)
-    return torch.tanh(u), log_prob
+    return torch.tanh(u), log_prob, u
+
+
+def squashed_gaussian_sample(
+    mu: Tensor,
+    log_std: Tensor,
+    deterministic: bool = False,
+    generator: torch.Generator | None = None,
+) -> tuple[Tensor, Tensor]:
+    """``(action, log_prob)`` of :func:`squashed_gaussian_rsample`."""
+    action, log_prob, _ = squashed_gaussian_rsample(mu, log_std, deterministic, generator)
+    return action, log_prob
+
+
+def squashed_gaussian_log_prob_of_pre_tanh(mu: Tensor, log_std: Tensor, u: Tensor) -> Tensor:
+    """Exact log-density of the action ``tanh(u)`` under ``tanh(N(mu, std^2))``, from ``u``.
+
+    Unlike :func:`squashed_gaussian_log_prob`, which has to invert ``tanh`` (and so clamps
+    saturated actions: any ``|u| > 7.25`` maps back to 7.25), this is the density the sample was
+    drawn with, whatever ``u`` was, and its gradients in ``mu`` and ``log_std`` are exact.
+
+    Args:
+        mu: ``(..., A)``.
+        log_std: ``(..., A)``.
+        u: ``(..., A)`` pre-tanh samples (:func:`squashed_gaussian_rsample`'s third output).
+
+    Returns:
+        ``(...,)`` log-densities.
+    """
+    z = (u - mu) * torch.exp(-log_std)
+    log_normal = -0.5 * z.square() - log_std - _LOG_SQRT_2PI
+    return (log_normal - tanh_log_det_jacobian(u)).sum(dim=-1)
 
 
 def squashed_gaussian_log_prob(mu: Tensor, log_std: Tensor, action: Tensor) -> Tensor:
     """Log-density of given actions under ``tanh(N(mu, std^2))``, summed over action dimensions.
 
-    Actions are clamped to ``[-1 + ACTION_CLAMP, 1 - ACTION_CLAMP]`` so that ``atanh`` is finite.
+    Actions are clamped to ``[-1 + ACTION_CLAMP, 1 - ACTION_CLAMP]`` so that ``atanh`` is finite;
+    a saturated action (``|u| > 7.25`` before the tanh, and every ``|u| > 9`` in float32, where
+    ``tanh(u)`` is exactly 1) therefore gets a wrong density. Where the pre-tanh sample is known,
+    use :func:`squashed_gaussian_log_prob_of_pre_tanh`.
 
     Args:
         mu: ``(..., A)``.
@@ -83,10 +118,7 @@ def squashed_gaussian_log_prob(mu: Tensor, log_std: Tensor, action: Tensor) -> T
         ``(...,)`` log-densities.
     """
     a = action.clamp(-1.0 + ACTION_CLAMP, 1.0 - ACTION_CLAMP)
-    u = torch.atanh(a)
-    z = (u - mu) * torch.exp(-log_std)
-    log_normal = -0.5 * z.square() - log_std - _LOG_SQRT_2PI
-    return (log_normal - tanh_log_det_jacobian(u)).sum(dim=-1)
+    return squashed_gaussian_log_prob_of_pre_tanh(mu, log_std, torch.atanh(a))
 
 
 class SquashedGaussianHead(nn.Module):

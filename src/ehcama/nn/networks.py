@@ -21,6 +21,8 @@ from ehcama.nn.heads import (
     QHead,
     SquashedGaussianHead,
     squashed_gaussian_log_prob,
+    squashed_gaussian_log_prob_of_pre_tanh,
+    squashed_gaussian_rsample,
 )
 from ehcama.nn.hgat import FlatEncoder, GraphEncoder
 from ehcama.nn.per_agent import linear
@@ -134,20 +136,47 @@ class Actor(nn.Module):
         )
         return action, log_prob, out.h_new
 
-    def log_prob(self, obs: ReconObs, h: Tensor, action: Tensor) -> tuple[Tensor, Tensor]:
+    def sample(
+        self, obs: ReconObs, h: Tensor, generator: torch.Generator | None = None
+    ) -> tuple[Tensor, Tensor, Tensor, Tensor]:
+        """A Gaussian head's sample with its pre-tanh value (for exact log-densities later).
+
+        The same draw as :meth:`act` with ``deterministic=False`` and the same ``generator``.
+
+        Returns:
+            ``(action (B, N, A), log_prob (B, N), u (B, N, A) with action = tanh(u),
+            h_new (B, N, hidden_size))``.
+        """
+        out = self(obs, h)
+        if out.mu is None or out.log_std is None:
+            raise TypeError("Actor.sample needs a SquashedGaussianHead")
+        action, log_prob, u = squashed_gaussian_rsample(out.mu, out.log_std, False, generator)
+        return action, log_prob, u, out.h_new
+
+    def log_prob(
+        self, obs: ReconObs, h: Tensor, action: Tensor | None = None, pre_tanh: Tensor | None = None
+    ) -> tuple[Tensor, Tensor]:
         """Log-density of given actions (Gaussian head only).
 
         Args:
             obs: Observation batch.
             h: ``(B, N, hidden_size)`` hidden state.
-            action: ``(B, N, A)`` actions in [-1, 1].
+            action: ``(B, N, A)`` actions in [-1, 1]; their density goes through ``atanh`` of
+                the clamped action, inexact for saturated actions.
+            pre_tanh: ``(B, N, A)`` the pre-tanh samples ``u`` of the actions (:meth:`sample`):
+                the exact density of ``tanh(u)``. Give exactly one of the two.
 
         Returns:
             ``(log_prob (B, N), h_new (B, N, hidden_size))``.
         """
+        if (action is None) == (pre_tanh is None):
+            raise TypeError("Actor.log_prob takes exactly one of action and pre_tanh")
         out = self(obs, h)
         if out.mu is None or out.log_std is None:
             raise TypeError("Actor.log_prob needs a SquashedGaussianHead")
+        if pre_tanh is not None:
+            return squashed_gaussian_log_prob_of_pre_tanh(out.mu, out.log_std, pre_tanh), out.h_new
+        assert action is not None
         return squashed_gaussian_log_prob(out.mu, out.log_std, action), out.h_new
 
 
