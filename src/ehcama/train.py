@@ -111,6 +111,7 @@ class Trainer:
         self.env = ReconEnv(cfg.env, num_envs=cfg.num_envs, device=self.device, seed=cfg.seed, obs_mode=self.spec.obs_mode)
         self.learner: Learner = build_learner(cfg).to(self.device)
         self.groups = self.learner.param_groups()
+        self.clip_units = self.learner.clip_units()
         self.optimizers = {name: torch.optim.Adam(params, lr=cfg.lr) for name, params in self.groups.items()}
         self.buffer: GraphReplayBuffer | None = None
         self.rollout: Rollout | None = None
@@ -145,7 +146,7 @@ class Trainer:
     # ------------------------------------------------------------------ one update
     def update(self, batch: ReplayBatch | RolloutBatch | None = None) -> None:
         """One gradient step on every parameter group from ``batch`` (default: a minibatch
-        sampled from the replay): named losses, one backward, per-group clipping and steps."""
+        sampled from the replay): named losses, one backward, clipping (:meth:`clip_gradients`) and steps."""
         if batch is None:
             if self.buffer is None:
                 raise RuntimeError(f"{self.cfg.method} learns on-policy: update() needs its rollout")
@@ -157,13 +158,20 @@ class Trainer:
         for opt in self.optimizers.values():
             opt.zero_grad(set_to_none=True)
         torch.stack(list(losses.values())).sum().backward()
-        for name, opt in self.optimizers.items():
-            if self.cfg.grad_clip > 0:
-                torch.nn.utils.clip_grad_norm_(self.groups[name], self.cfg.grad_clip)
+        self.clip_gradients()
+        for opt in self.optimizers.values():
             opt.step()
         self.learner.update_targets()
         self.updates += 1
         self.last_stats = {**{f"loss_{k}": v.item() for k, v in losses.items()}, **stats}
+
+    def clip_gradients(self) -> None:
+        """Clip each of the learner's clip units (:meth:`Learner.clip_units`: every twin critic
+        on its own, the actor, the temperature) to the global norm ``grad_clip``."""
+        if self.cfg.grad_clip > 0:
+            for units in self.clip_units.values():
+                for params in units:
+                    torch.nn.utils.clip_grad_norm_(params, self.cfg.grad_clip)
 
     # ------------------------------------------------------------------ collection
     def start_collection(self) -> None:

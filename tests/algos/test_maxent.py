@@ -192,3 +192,20 @@ def test_ehcama_learns_beyond_its_untrained_self_and_random(tmp_path):
         if after > before + 50 and after > random_return + 20:
             return
     pytest.fail(f"EHCAMA beat neither its untrained self by 50 nor random by 20 with any seed: (seed, before, after, random) = {runs}")
+
+
+def test_twin_critics_are_clipped_each_by_its_own_norm(tmp_path):
+    """One critic's large gradient must not shrink its twin's (one joint norm coupled them)."""
+    cfg = replace(preset("smoke"), device="cpu", grad_clip=1.0)
+    trainer = Trainer(cfg, tmp_path / "run", progress=False)
+    big, small = trainer.learner.critics
+    for p in big.parameters():
+        p.grad = torch.full_like(p, 100.0)
+    for p in small.parameters():
+        p.grad = torch.full_like(p, 1e-3)
+    before = [p.grad.clone() for p in small.parameters()]
+    trainer.clip_gradients()
+    for p, g in zip(small.parameters(), before, strict=True):
+        assert torch.equal(p.grad, g)
+    norm = torch.linalg.vector_norm(torch.stack([p.grad.norm() for p in big.parameters()]))
+    assert float(norm) == pytest.approx(1.0, rel=1e-4)

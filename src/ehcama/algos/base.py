@@ -194,6 +194,15 @@ class Learner(nn.Module):
         """Parameters each named loss may reach (disjoint)."""
         return {"critic": list(self.critics.parameters()), "actor": list(self.actor.parameters())}
 
+    def clip_units(self) -> dict[str, list[list[nn.Parameter]]]:
+        """For each parameter group, the sets of parameters whose gradients are clipped to
+        ``grad_clip`` by their own global norm: one per critic (twin critics are separate
+        networks with separate losses, so one critic's large gradient must not shrink the
+        other's), the whole group otherwise."""
+        units = {name: [params] for name, params in self.param_groups().items()}
+        units["critic"] = [list(critic.parameters()) for critic in self.critics]
+        return units
+
     def losses(self, batch: ReplayBatch, generator: torch.Generator | None) -> tuple[dict[str, Tensor], dict[str, float]]:
         """Named losses of one minibatch, and scalar statistics to log."""
         raise NotImplementedError
