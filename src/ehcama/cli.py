@@ -228,10 +228,11 @@ def _read_config_file(path: Path) -> dict[str, Any]:
 @click.option("--set", "overrides", multiple=True, metavar="KEY=VALUE", help="Override any TrainConfig field (env.NAME for the scenario); repeatable.")
 @click.option("--resume", "resume_dir", default=None, type=click.Path(path_type=Path), help="Continue the run in this directory from its last checkpoint.")
 @click.option("--progress/--no-progress", default=True, help="Show the progress bar.")
+@click.option("--print-config", is_flag=True, help="Print the resolved TrainConfig as JSON and exit (nothing is trained or written).")
 @click.pass_context
 def train(ctx: click.Context, method: str, uavs: int, preset_name: str, seed: int, out: Path | None, device: str | None,
           episodes: int | None, config_file: Path | None, overrides: tuple[str, ...], resume_dir: Path | None,
-          progress: bool) -> None:  # fmt: skip
+          progress: bool, print_config: bool) -> None:  # fmt: skip
     """Train a method and write a run directory; prints its evaluation next to the reference policies."""
     import time
 
@@ -264,6 +265,9 @@ def train(ctx: click.Context, method: str, uavs: int, preset_name: str, seed: in
         extra["episodes"] = episodes
     cfg = preset(preset_name, method=method, num_uavs=uavs, seed=seed).with_overrides(extra)
     get_method(cfg.method)
+    if print_config:
+        click.echo(json.dumps(cfg.to_dict(), indent=2))
+        return
     from ehcama.envs.recon import resolve_device
 
     resolve_device(cfg.device)

@@ -3,8 +3,10 @@
 ``TrainConfig()`` holds the paper's numbers (Section 5.2, SPEC section 2). The presets scale
 the same configuration to a budget:
 
-- ``paper``: the paper (100K training episodes, d = 256, 50K-timeslot replay); GPU or cluster.
-- ``quick``: fits a 2-core CPU (EHCAMA at 20 UAVs in at most 15 minutes) and learns the task.
+- ``paper``: the paper to the letter, ``TrainConfig()`` itself (100K training episodes, d = 256,
+  50K-timeslot replay, absolute local states, exact hidden states); GPU or cluster.
+- ``quick``: fits a 2-core CPU (EHCAMA at 20 UAVs in at most 15 minutes) and learns the task;
+  besides the budget it departs from the paper in relative positions and float16 hidden states.
 - ``smoke``: seconds, for tests; it exercises every code path, it does not learn much.
 """
 
@@ -43,9 +45,10 @@ class TrainConfig:
     """d, the width of every FC and GRU layer (paper: 256)."""
     heads: int = 4
     """Attention heads per HGAT layer (paper: 4)."""
-    relative_positions: bool = True
+    relative_positions: bool = False
     """HGAT encoders see observed UAVs and PoIs relative to the observing UAV (translation
-    invariant; the UAV's own state stays absolute). False: the paper's absolute local states."""
+    invariant; the UAV's own state stays absolute; ``quick`` and ``smoke`` turn it on, it learns
+    much faster there). False: the paper's absolute local states (position / area)."""
     lr: float = 1e-3
     """Adam learning rate of the actor, the critics and the temperature (paper: 1e-3)."""
     gamma: float = 0.95
@@ -74,8 +77,10 @@ class TrainConfig:
     """On-policy methods (Variant B): timeslots per update, with GAE."""
     gae_lambda: float = 0.95
     """On-policy methods: GAE lambda."""
-    hidden_dtype: HiddenDtype = "float16"
-    """Storage dtype of hidden states in the replay (GRU states lie in (-1, 1))."""
+    hidden_dtype: HiddenDtype = "float32"
+    """Storage dtype of hidden states in the replay: float32 stores them exactly, as the paper
+    does; float16 (``quick`` and ``smoke``) halves the replay's memory with an absolute error
+    below 2.5e-4 (GRU states lie in (-1, 1))."""
     eval_every: int = 200
     """Evaluate every this many training episodes (0: only at the end)."""
     eval_episodes: int = 20
@@ -172,6 +177,9 @@ def preset(name: str, method: str = "ehcama", num_uavs: int = 20, seed: int = 0)
     base = TrainConfig(method=method, preset=name, seed=seed, env=env)
     if name == "paper":
         return base
+    # The departures from the paper that `quick` and `smoke` make besides their budget (the
+    # README's departures table): relative positions in the HGAT encoders, float16 hidden states.
+    base = replace(base, relative_positions=True, hidden_dtype="float16")
     if name == "quick":
         # The paper's learning hyper-parameters (lr, gamma, tau, alpha 2.5, minibatch 128,
         # 4 updates per 100 timeslots, 50K replay) on a budget: d = 64 and 640 episodes.

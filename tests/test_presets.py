@@ -1,0 +1,67 @@
+"""The presets against the paper: ``paper`` is the paper to the letter, the others list their
+departures, and ``ehcama train --print-config`` shows what a command would train."""
+
+from __future__ import annotations
+
+import json
+from dataclasses import fields
+
+import pytest
+
+from ehcama.cli import main
+from ehcama.config import TrainConfig, preset
+from ehcama.experiments import make_plan
+
+# Each departure of `quick` from the paper besides its budget, as (field, paper's value).
+DEPARTURES = {"relative_positions": False, "hidden_dtype": "float32"}
+BUDGET = {"episodes", "num_envs", "hidden", "heads", "batch_size", "buffer_capacity", "updates_per_timeslot",
+          "warmup_timeslots", "rollout_length", "eval_every", "eval_episodes", "final_eval_episodes",
+          "checkpoint_every", "gif", "env", "preset"}  # fmt: skip
+
+
+def test_paper_preset_is_the_paper_to_the_letter():
+    paper = preset("paper")
+    assert paper.relative_positions is False  # SPEC section 1: local states are position / 200
+    assert paper.hidden_dtype == "float32"  # stored hidden states exact
+    assert (paper.hidden, paper.heads, paper.lr, paper.gamma, paper.tau) == (256, 4, 1e-3, 0.95, 0.01)
+    assert (paper.batch_size, paper.buffer_capacity, paper.updates_per_timeslot, paper.alpha) == (128, 50_000, 0.04, 2.5)
+    assert (paper.episodes, paper.final_eval_episodes) == (100_000, 10_000)
+    assert {f.name: getattr(paper, f.name) for f in fields(TrainConfig) if f.name != "preset"} == {
+        f.name: getattr(TrainConfig(), f.name) for f in fields(TrainConfig) if f.name != "preset"
+    }
+
+
+@pytest.mark.parametrize("name", ["quick", "smoke"])
+def test_the_other_presets_depart_only_where_the_readme_says(name):
+    cfg, paper = preset(name), preset("paper")
+    differ = {f.name for f in fields(TrainConfig) if getattr(cfg, f.name) != getattr(paper, f.name)}
+    assert differ - BUDGET == set(DEPARTURES)
+    # every departure can be turned off with --set
+    off = cfg.with_overrides(DEPARTURES)
+    assert all(getattr(off, k) == v for k, v in DEPARTURES.items())
+
+
+def test_paper_experiment_trials_use_absolute_local_states():
+    plan = make_plan("scalability", "paper", methods=("ehcama",), uavs=(20,), seeds=(0,))
+    assert all(t.config["relative_positions"] is False for t in plan.trials)
+    quick = make_plan("scalability", "quick", methods=("ehcama",), uavs=(20,), seeds=(0,))
+    assert all(t.config["relative_positions"] is True for t in quick.trials)
+
+
+def test_print_config_shows_the_resolved_config_and_writes_nothing(capsys, tmp_path, monkeypatch):
+    monkeypatch.chdir(tmp_path)
+    assert main(["train", "--preset", "paper", "--print-config"]) == 0
+    data = json.loads(capsys.readouterr().out)
+    assert TrainConfig.from_dict(data) == preset("paper")
+    assert data["relative_positions"] is False
+    assert main(["train", "--set", "relative_positions=false", "--episodes", "7", "--print-config"]) == 0
+    data = json.loads(capsys.readouterr().out)
+    assert (data["preset"], data["relative_positions"], data["episodes"]) == ("quick", False, 7)
+    assert list(tmp_path.iterdir()) == []
+
+
+def test_pettingzoo_view_is_exported():
+    from ehcama.envs import ReconParallelEnv
+    from ehcama.envs.pettingzoo_env import ReconParallelEnv as direct
+
+    assert ReconParallelEnv is direct
