@@ -13,7 +13,7 @@ from ehcama.config import TrainConfig, preset
 from ehcama.experiments import make_plan
 
 # Each departure of `quick` from the paper besides its budget, as (field, paper's value).
-DEPARTURES = {"relative_positions": False, "hidden_dtype": "float32"}
+DEPARTURES = {"relative_positions": False, "hidden_dtype": "float32", "log_std_bound": "clamp"}
 BUDGET = {"episodes", "num_envs", "hidden", "heads", "batch_size", "buffer_capacity", "updates_per_timeslot",
           "warmup_timeslots", "rollout_length", "eval_every", "eval_episodes", "final_eval_episodes",
           "checkpoint_every", "gif", "env", "preset"}  # fmt: skip

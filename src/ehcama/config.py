@@ -21,6 +21,7 @@ from ehcama.envs.config import ReconConfig
 Preset = Literal["paper", "quick", "smoke"]
 PRESETS: tuple[str, ...] = ("paper", "quick", "smoke")
 HiddenDtype = Literal["float16", "bfloat16", "float32"]
+LogStdBound = Literal["clamp", "tanh"]
 
 
 @dataclass(frozen=True)
@@ -49,6 +50,9 @@ class TrainConfig:
     """HGAT encoders see observed UAVs and PoIs relative to the observing UAV (translation
     invariant; the UAV's own state stays absolute; ``quick`` and ``smoke`` turn it on, it learns
     much faster there). False: the paper's absolute local states (position / area)."""
+    log_std_bound: LogStdBound = "clamp"
+    """How the Gaussian actor bounds ``log sigma`` to [-5, 2]: "clamp" (SPEC's "clamped"; zero
+    gradient outside) or "tanh" (a smooth rescale whose gradient never vanishes; ``quick``)."""
     lr: float = 1e-3
     """Adam learning rate of the actor, the critics and the temperature (paper: 1e-3)."""
     gamma: float = 0.95
@@ -76,7 +80,9 @@ class TrainConfig:
     rollout_length: int = 20
     """On-policy methods (Variant B): timeslots per update, with GAE."""
     gae_lambda: float = 0.95
-    """On-policy methods: GAE lambda."""
+    """On-policy methods: GAE lambda (1: the rollout's discounted returns minus V, plain A2C)."""
+    normalize_advantages: bool = True
+    """On-policy methods: advantages normalised to zero mean and unit std over the rollout."""
     hidden_dtype: HiddenDtype = "float32"
     """Storage dtype of hidden states in the replay: float32 stores them exactly, as the paper
     does; float16 (``quick`` and ``smoke``) halves the replay's memory with an absolute error
@@ -124,9 +130,11 @@ class TrainConfig:
         for name in ("gamma", "tau", "gae_lambda"):
             if getattr(self, name) > 1:
                 raise ValueError(f"TrainConfig.{name} must be <= 1, got {getattr(self, name)!r}")
-        for name in ("relative_positions", "adaptive_alpha", "checkpoint_replay", "gif"):
+        for name in ("relative_positions", "adaptive_alpha", "normalize_advantages", "checkpoint_replay", "gif"):
             if not isinstance(getattr(self, name), bool):
                 raise ValueError(f"TrainConfig.{name} must be true or false, got {getattr(self, name)!r}")
+        if self.log_std_bound not in ("clamp", "tanh"):
+            raise ValueError(f"TrainConfig.log_std_bound must be one of 'clamp', 'tanh', got {self.log_std_bound!r}")
         if self.hidden_dtype not in ("float16", "bfloat16", "float32"):
             raise ValueError(f"TrainConfig.hidden_dtype must be one of 'float16', 'bfloat16', 'float32', got {self.hidden_dtype!r}")
         if self.buffer_capacity < self.num_envs * self.env.horizon:
@@ -178,8 +186,9 @@ def preset(name: str, method: str = "ehcama", num_uavs: int = 20, seed: int = 0)
     if name == "paper":
         return base
     # The departures from the paper that `quick` and `smoke` make besides their budget (the
-    # README's departures table): relative positions in the HGAT encoders, float16 hidden states.
-    base = replace(base, relative_positions=True, hidden_dtype="float16")
+    # README's departures table): relative positions in the HGAT encoders, float16 hidden
+    # states, a smooth bound on log sigma.
+    base = replace(base, relative_positions=True, hidden_dtype="float16", log_std_bound="tanh")
     if name == "quick":
         # The paper's learning hyper-parameters (lr, gamma, tau, alpha 2.5, minibatch 128,
         # 4 updates per 100 timeslots, 50K replay) on a budget: d = 64 and 640 episodes.

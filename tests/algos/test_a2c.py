@@ -276,3 +276,17 @@ def test_gradient_of_a_saturated_log_probability_points_to_its_sample():
     torch.testing.assert_close(grad, torch.full((1, 2), 0.5))
     (wrong,) = torch.autograd.grad(squashed_gaussian_log_prob(mu, log_std, torch.tanh(u)).sum(), mu)
     assert (wrong < -2.7).all()
+
+
+def test_advantages_as_they_are_without_normalisation(tmp_path):
+    trainer = Trainer(smoke(rollout_length=10, normalize_advantages=False), tmp_path / "run", progress=False)
+    trainer.start_collection()
+    for _ in range(6):
+        trainer.step()
+    learner: AdvantageActorCritic = trainer.learner  # type: ignore[assignment]
+    batch = trainer.rollout.batch()
+    losses, _ = learner.losses(batch)
+    _, adv, _ = learner.advantages(batch)
+    logp = learner.actor.log_prob(batch.obs, batch.hidden["actor"], pre_tanh=batch.pre_tanh)[0].view_as(adv)
+    torch.testing.assert_close(losses["actor"], -(logp * adv).mean())
+    assert adv.std() > 2.0  # unnormalised: the loss above differs from the normalised one

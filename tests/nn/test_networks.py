@@ -451,3 +451,28 @@ def test_relative_encoder_sees_own_position_and_ignores_unobserved_entities() ->
         # same neighbourhood geometry, other place: only the own absolute state differs
         assert not torch.allclose(base, encoder(moved))
         torch.testing.assert_close(encoder(padded), base)  # an unobserved PoI never matters
+
+
+def test_log_std_bounds_clamp_and_tanh():
+    from ehcama.nn import SquashedGaussianHead
+
+    x = torch.randn(64, 8, generator=torch.Generator().manual_seed(0))
+    clamp = SquashedGaussianHead(8, 2, bound="clamp")
+    with torch.no_grad():
+        clamp.log_std.weight.mul_(40.0)  # raw values far beyond [-5, 2] both ways
+    raw = clamp.log_std(x)
+    _, log_std = clamp(x)
+    assert torch.equal(log_std, raw.clamp(-5.0, 2.0))
+    assert (raw > 2.0).any() and (raw < -5.0).any()
+    (grad,) = torch.autograd.grad(log_std.sum(), clamp.log_std.bias)
+    inside = ((raw > -5.0) & (raw < 2.0)).float().sum(0)
+    torch.testing.assert_close(grad, inside)  # zero gradient where clamped
+    smooth = SquashedGaussianHead(8, 2, bound="tanh")
+    smooth.load_state_dict(clamp.state_dict())
+    _, smooth_std = smooth(x)
+    assert (smooth_std >= -5.0).all() and (smooth_std <= 2.0).all()
+    expected = -5.0 + 3.5 * (torch.tanh(raw) + 1.0)
+    torch.testing.assert_close(smooth_std, expected)
+    assert not torch.equal(smooth_std, log_std)
+    with pytest.raises(ValueError, match="bound must be 'clamp' or 'tanh'"):
+        SquashedGaussianHead(8, 2, bound="hard")  # type: ignore[arg-type]

@@ -12,8 +12,11 @@ squashed-Gaussian actor, with a **state-value** critic ``V(o, m, h^V)`` on the s
   only stops the lambda-recursion, so nothing leaks across the boundary.
 - Policy loss: ``-(log pi(a | o, m, h^pi) * A).mean()`` with the advantages normalised over the
   rollout (zero mean, unit std over all timeslots, envs and UAVs: the scale of this
-  environment's rewards changes by orders of magnitude while a policy learns).
-- Value loss: ``(V(o, m, h^V) - R)^2`` averaged, ``R = A + V`` the (unnormalised) GAE returns.
+  environment's rewards changes by orders of magnitude while a policy learns;
+  ``normalize_advantages=false`` uses them as they are).
+- Value loss: ``(V(o, m, h^V) - R)^2`` averaged, ``R = A + V`` the (unnormalised) GAE returns,
+  with weight 1: the value network has its own parameters and its own Adam optimizer (the loss
+  reaches only its group), so a weight would only rescale a gradient that Adam normalises.
 - No entropy term (Table 1: Variant B has no E); the entropy estimate ``-log pi`` is logged only.
 - Recurrence without backpropagation through time: collection stores the (detached) hidden
   states each timeslot was acted on, as EHCAMA's replay does, and the update recomputes the
@@ -161,7 +164,12 @@ class AdvantageActorCritic(Learner):
         """Policy and value losses of one rollout (``generator`` is unused: nothing is sampled)."""
         value, adv, ret = self.advantages(batch)
         logp = self.actor.log_prob(batch.obs, batch.hidden["actor"], pre_tanh=batch.pre_tanh)[0].view_as(adv)
-        norm = (adv - adv.mean()) / (adv.std() + 1e-8) if adv.numel() > 1 else adv - adv.mean()
+        if not self.cfg.normalize_advantages:
+            norm = adv
+        elif adv.numel() > 1:
+            norm = (adv - adv.mean()) / (adv.std() + 1e-8)
+        else:
+            norm = adv - adv.mean()
         actor_loss = -(logp * norm).mean()
         critic_loss = (value - ret).square().mean()
         stats = {

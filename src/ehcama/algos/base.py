@@ -78,7 +78,8 @@ class Learner(nn.Module):
         net = dict(kind=kind, hidden=cfg.hidden, heads=cfg.heads, communication=spec.communication,
                    recurrent=spec.recurrent, flat_dim=flat_dim, relative=cfg.relative_positions,
                    relative_scale=cfg.env.area / cfg.env.obs_range)  # fmt: skip
-        self.actor: Actor = build_actor(policy=spec.policy, act_dim=ACT_DIM, num_agents=self.num_agents, **net)  # type: ignore[arg-type]
+        self.actor: Actor = build_actor(policy=spec.policy, act_dim=ACT_DIM, num_agents=self.num_agents,  # type: ignore[arg-type]
+                                        log_std_bound=cfg.log_std_bound, **net)  # fmt: skip
         self.critics = self.build_critics(net, num_critics)
         if self.off_policy:
             self.target_actor = copy.deepcopy(self.actor).requires_grad_(False)

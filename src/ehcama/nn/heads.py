@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import math
+from typing import Literal
 
 import torch
 import torch.nn.functional as F
@@ -13,6 +14,7 @@ from ehcama.nn.per_agent import linear
 
 _LOG_SQRT_2PI = 0.5 * math.log(2.0 * math.pi)
 _LOG_2 = math.log(2.0)
+LogStdBound = Literal["clamp", "tanh"]
 ACTION_CLAMP = 1e-6
 """Given actions are clamped to ``[-1 + ACTION_CLAMP, 1 - ACTION_CLAMP]`` before ``atanh``."""
 
@@ -124,9 +126,12 @@ def squashed_gaussian_log_prob(mu: Tensor, log_std: Tensor, action: Tensor) -> T
 class SquashedGaussianHead(nn.Module):
     """Two linear layers for ``mu`` and ``log sigma`` of a tanh-squashed Gaussian policy.
 
-    ``log sigma`` is bounded smoothly, not hard-clamped: ``raw`` is mapped by
-    ``log_std_min + (log_std_max - log_std_min) * (tanh(raw) + 1) / 2`` so the gradient never
-    vanishes at the bound (the SpinningUp / CleanRL SAC choice).
+    ``log sigma`` is bounded to ``[log_std_min, log_std_max]`` in one of two ways:
+
+    - ``bound="clamp"``: ``clamp(raw, min, max)``, SPEC section 2's "clamped" (the paper preset);
+      the gradient is zero outside the bounds.
+    - ``bound="tanh"``: ``min + (max - min) * (tanh(raw) + 1) / 2``, a smooth bound whose
+      gradient never vanishes (the SpinningUp / CleanRL SAC choice; the quick preset).
 
     Args:
         in_dim: Input feature size.
@@ -134,6 +139,7 @@ class SquashedGaussianHead(nn.Module):
         log_std_min: Lower bound of ``log sigma``.
         log_std_max: Upper bound of ``log sigma``.
         num_agents: None: shared by all agents; an int N: one pair of layers per agent.
+        bound: "clamp" or "tanh".
     """
 
     def __init__(
@@ -143,22 +149,28 @@ class SquashedGaussianHead(nn.Module):
         log_std_min: float = -5.0,
         log_std_max: float = 2.0,
         num_agents: int | None = None,
+        bound: LogStdBound = "tanh",
     ) -> None:
         super().__init__()
         if not log_std_min < log_std_max:
             raise ValueError(
                 f"SquashedGaussianHead: need log_std_min < log_std_max, got {log_std_min}, {log_std_max}"
             )
+        if bound not in ("clamp", "tanh"):
+            raise ValueError(f"SquashedGaussianHead: bound must be 'clamp' or 'tanh', got {bound!r}")
         self.act_dim = act_dim
         self.log_std_min = log_std_min
         self.log_std_max = log_std_max
+        self.bound = bound
         self.mu = linear(in_dim, act_dim, num_agents)
         self.log_std = linear(in_dim, act_dim, num_agents)
 
     def forward(self, x: Tensor) -> tuple[Tensor, Tensor]:
         """``x (..., in_dim) -> (mu (..., A), log_std (..., A))``, log_std in [min, max]."""
-        raw = torch.tanh(self.log_std(x))
-        log_std = self.log_std_min + 0.5 * (self.log_std_max - self.log_std_min) * (raw + 1.0)
+        raw = self.log_std(x)
+        if self.bound == "clamp":
+            return self.mu(x), raw.clamp(self.log_std_min, self.log_std_max)
+        log_std = self.log_std_min + 0.5 * (self.log_std_max - self.log_std_min) * (torch.tanh(raw) + 1.0)
         return self.mu(x), log_std
 
     @staticmethod

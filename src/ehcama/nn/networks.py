@@ -18,6 +18,7 @@ from ehcama.envs.obs import ReconObs
 from ehcama.nn.core import RecurrentCore
 from ehcama.nn.heads import (
     DeterministicHead,
+    LogStdBound,
     QHead,
     SquashedGaussianHead,
     squashed_gaussian_log_prob,
@@ -323,6 +324,7 @@ def build_actor(
     relative: bool = False,
     relative_scale: float = 1.0,
     num_agents: int | None = None,
+    log_std_bound: LogStdBound = "tanh",
 ) -> Actor:
     """Build a shared actor, or one actor per UAV (``num_agents``).
 
@@ -339,6 +341,8 @@ def build_actor(
         relative_scale: Factor on relative positions.
         num_agents: None: one network shared by all UAVs (any N). An int N: one network per UAV
             (flat encoder, no recurrence), for exactly N UAVs.
+        log_std_bound: How a Gaussian head bounds ``log sigma``: "clamp" or "tanh" (see
+            :class:`SquashedGaussianHead`).
 
     Returns:
         The :class:`Actor`.
@@ -347,7 +351,7 @@ def build_actor(
     core = RecurrentCore(encoder.out_dim, hidden, recurrent, num_agents)
     head: PolicyHead
     if policy == "gaussian":
-        head = SquashedGaussianHead(core.out_dim, act_dim, num_agents=num_agents)
+        head = SquashedGaussianHead(core.out_dim, act_dim, num_agents=num_agents, bound=log_std_bound)
     elif policy == "deterministic":
         head = DeterministicHead(core.out_dim, act_dim, num_agents)
     else:
