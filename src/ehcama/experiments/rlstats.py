@@ -1,0 +1,96 @@
+"""Few-seed statistics of the field (Agarwal et al. 2021, "Deep RL at the Edge of the Statistical
+Precipice"; Gorsane et al. 2022, the cooperative MARL evaluation protocol), through ``rliable``.
+
+A *score matrix* of one method at one team size is ``(seeds, episodes)``: row ``s`` holds the
+metric of every evaluation episode of the run trained with seed ``s``. Episode ``k`` of seed
+``s`` is the same episode for every method (the evaluation seeds follow the training seed), so
+the columns play the part of rliable's *tasks*: the stratified bootstrap resamples the seeds
+(runs) of each column independently, and the probability of improvement compares the methods
+episode by episode and averages over the episodes.
+
+- :func:`iqm_intervals`: interquartile mean over seeds and episodes, with stratified-bootstrap
+  95% intervals.
+- :func:`improvement_probabilities`: ``P(X > Y)`` for a reference method X against each other
+  method Y (Mann-Whitney over seeds, averaged over episodes), with stratified-bootstrap 95%
+  intervals. 0.5 means no difference; an interval above 0.5 means X is better.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Iterator, Mapping
+from contextlib import contextmanager
+
+import numpy as np
+
+DEFAULT_REPS = 2_000
+"""Bootstrap replications (rliable's examples use 2,000 for the probability of improvement)."""
+
+
+def _rliable():  # imported on use: rliable pulls arch, statsmodels and pandas
+    from rliable import library, metrics
+
+    return library, metrics
+
+
+@contextmanager
+def _seeded(seed: int) -> Iterator[None]:
+    """rliable's stratified bootstrap draws its indices from NumPy's global RNG (whatever
+    ``random_state`` says), so the global RNG is seeded for the call and restored after."""
+    state = np.random.get_state()
+    np.random.seed(seed)
+    try:
+        yield
+    finally:
+        np.random.set_state(state)
+
+
+def _check(key: object, scores: np.ndarray) -> np.ndarray:
+    scores = np.asarray(scores, dtype=np.float64)
+    if scores.ndim != 2 or scores.shape[0] < 1 or scores.shape[1] < 1:
+        raise ValueError(f"score matrix of {key!r} must be (seeds, episodes) with both >= 1, got shape {scores.shape}")
+    if not np.isfinite(scores).all():
+        raise ValueError(f"score matrix of {key!r} holds non-finite values")
+    return scores
+
+
+def iqm_intervals(
+    scores: Mapping[str, np.ndarray], reps: int = DEFAULT_REPS, seed: int = 0
+) -> dict[str, tuple[float, float, float]]:
+    """``{key: (IQM, low, high)}`` of each ``(seeds, episodes)`` score matrix.
+
+    Args:
+        scores: score matrices by key (e.g. ``"ehcama@20"``).
+        reps: bootstrap replications.
+        seed: seed of the bootstrap (the same seed gives the same intervals).
+    """
+    library, metrics = _rliable()
+    checked = {k: _check(k, v) for k, v in scores.items()}
+    with _seeded(seed):
+        point, interval = library.get_interval_estimates(checked, lambda x: np.array([metrics.aggregate_iqm(x)]), reps=reps)
+    return {k: (float(point[k][0]), float(interval[k][0][0]), float(interval[k][1][0])) for k in checked}
+
+
+def improvement_probabilities(
+    reference: np.ndarray, others: Mapping[str, np.ndarray], reps: int = DEFAULT_REPS, seed: int = 0
+) -> dict[str, tuple[float, float, float]]:
+    """``{name: (P(reference > other), low, high)}`` for each other method's score matrix.
+
+    The matrices must have the same number of episodes (columns: episode k of each seed is the
+    same episode for every method); the numbers of seeds may differ.
+    """
+    library, metrics = _rliable()
+    ref = _check("reference", reference)
+    pairs = {}
+    for name, other in others.items():
+        other = _check(name, other)
+        if other.shape[1] != ref.shape[1]:
+            raise ValueError(
+                f"score matrix of {name!r} has {other.shape[1]} episodes, the reference {ref.shape[1]}: "
+                "the methods must be evaluated on the same episodes"
+            )
+        pairs[name] = [ref, other]
+    if not pairs:
+        return {}
+    with _seeded(seed):
+        point, interval = library.get_interval_estimates(pairs, metrics.probability_of_improvement, reps=reps)
+    return {k: (float(point[k]), float(np.ravel(interval[k])[0]), float(np.ravel(interval[k])[1])) for k in pairs}
