@@ -335,12 +335,12 @@ def test_bad_config_files(tmp_path, capsys, text, message):
 
 def test_a_good_config_file_is_applied(tmp_path, capsys):
     path = tmp_path / "cfg.json"
-    path.write_text(json.dumps({"episodes": 4, "device": "cpu", "gif": False, "final_eval_episodes": 2,
+    path.write_text(json.dumps({"episodes": 8, "device": "cpu", "gif": False, "final_eval_episodes": 2,
                                 "env": {"num_pois": 30}}))  # fmt: skip
     code, _, err = run_cli(capsys, "train", "--preset", "smoke", "--config", str(path), "--out", str(tmp_path / "run"), "--no-progress")
     assert code == 0, err
     saved = json.loads((tmp_path / "run" / "config.json").read_text())["config"]
-    assert saved["episodes"] == 4 and saved["env"]["num_pois"] == 30
+    assert saved["episodes"] == 8 and saved["env"]["num_pois"] == 30
 
 
 @pytest.mark.slow

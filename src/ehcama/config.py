@@ -204,3 +204,131 @@ def preset(name: str, method: str = "ehcama", num_uavs: int = 20, seed: int = 0)
         checkpoint_every=8,
         gif=False,
     )
+
+
+# ---------------------------------------------------------------------------- what a run will do
+# The rules below mirror the training loop (ehcama.train.Trainer.step and the replay's slot
+# ring, ehcama.buffer); tests/test_config_checks.py compares them with real runs.
+
+
+def run_rounds(cfg: TrainConfig) -> int:
+    """Collection rounds of a run: the ``num_envs`` environments run in lockstep, so each round
+    of ``env.horizon`` timeslots finishes ``num_envs`` episodes and the run stops at
+    ``ceil(episodes / num_envs)`` rounds."""
+    return math.ceil(cfg.episodes / cfg.num_envs)
+
+
+def run_timeslots(cfg: TrainConfig) -> int:
+    """Timeslots a run collects (all environments together)."""
+    return run_rounds(cfg) * cfg.env.horizon * cfg.num_envs
+
+
+def replay_max(cfg: TrainConfig) -> int:
+    """The most timeslots the replay ever holds ready to sample: ``buffer_capacity`` rounded up
+    to whole episodes, less one timeslot of each environment's episode being written (the
+    successor row of its latest timeslot is not there yet)."""
+    return math.ceil(cfg.buffer_capacity / cfg.env.horizon) * cfg.env.horizon - cfg.num_envs
+
+
+def _eligible_steps(cfg: TrainConfig) -> tuple[int, int]:
+    """(env steps after which an off-policy run pays updates, the largest replay size of the
+    run): the steps with ``timeslots >= warmup_timeslots`` and at least ``batch_size`` sampleable
+    timeslots in the replay."""
+    T, E, B = cfg.env.horizon, cfg.num_envs, cfg.batch_size
+    free = math.ceil(cfg.buffer_capacity / T) - E  # finished episodes the ring keeps beside the E being written
+    first = -(-cfg.warmup_timeslots // E)  # first step whose cumulative timeslots reach the warm-up
+    rounds = run_rounds(cfg)
+    steady = max(-(-free // E), -(-first // T))  # from this round on, every round is the same
+    total, largest, r = 0, 0, 0
+    while r < rounds:
+        base = min(r * E, free) * T  # sampleable rows of the finished episodes during round r
+        low = max(1, -(-(B - base) // E), first - r * T)  # steps t = 1 .. T - 1 inside the round
+        count = max(0, T - low)
+        ends = min((r + 1) * E, free) * T  # at the round's last step the finished episodes move on
+        count += int(ends >= B and (r + 1) * T >= first)
+        largest = max(largest, base + E * (T - 1), ends)
+        if r >= steady:  # the remaining rounds repeat this one
+            return total + count * (rounds - r), largest
+        total += count
+        r += 1
+    return total, largest
+
+
+def planned_updates(cfg: TrainConfig, off_policy: bool = True) -> int:
+    """Gradient updates the run of ``cfg`` will make.
+
+    Off-policy: ``updates_per_timeslot * num_envs`` is added to a debt after every env step with
+    the warm-up passed and a minibatch in the replay, and each whole unit is paid as an update.
+    On-policy: one update per ``rollout_length`` env steps (a rollout runs across episode ends).
+    """
+    steps = run_rounds(cfg) * cfg.env.horizon
+    if not off_policy:
+        return steps // cfg.rollout_length
+    eligible, _ = _eligible_steps(cfg)
+    per_step = cfg.updates_per_timeslot * cfg.num_envs
+    if eligible * per_step >= 2:
+        return math.floor(eligible * per_step)  # the trainer's running float sum; exact up to rounding at integers
+    debt, updates = 0.0, 0
+    for _ in range(eligible):  # few updates: replay the trainer's sum, whose rounding decides 0 or 1
+        debt += per_step
+        while debt >= 1.0:
+            updates += 1
+            debt -= 1.0
+    return updates
+
+
+def check_trainable(cfg: TrainConfig, off_policy: bool = True) -> None:
+    """Refuse a config whose run could not do what it says: no periodic evaluation or checkpoint
+    although one was asked for, or a learner that would never update.
+
+    Args:
+        cfg: the resolved configuration.
+        off_policy: whether the method learns from the replay (False: on-policy rollouts, for
+            which the replay's fields do not apply).
+
+    Raises:
+        ValueError: one line naming the fields and what would happen.
+    """
+    for name, what in (("eval_every", "no periodic evaluation"), ("checkpoint_every", "no periodic checkpoint")):
+        every = getattr(cfg, name)
+        if every > cfg.episodes:
+            raise ValueError(
+                f"TrainConfig.{name} ({every}) is longer than the run (episodes {cfg.episodes}): {what} would "
+                f"happen; set {name} <= episodes, or 0 for only the one at the end"
+            )
+    rounds, T, E = run_rounds(cfg), cfg.env.horizon, cfg.num_envs
+    run = f"episodes {cfg.episodes} in {rounds} round(s) of num_envs {E} x env.horizon {T}"
+    if not off_policy:
+        if cfg.rollout_length > rounds * T:
+            raise ValueError(
+                f"TrainConfig.rollout_length ({cfg.rollout_length}) is longer than the run: each environment "
+                f"collects {rounds * T} timeslots ({run}), so the on-policy learner would never update; "
+                f"lower rollout_length or raise episodes"
+            )
+        return
+    if cfg.batch_size > replay_max(cfg):
+        raise ValueError(
+            f"TrainConfig.batch_size ({cfg.batch_size}) is larger than the replay: buffer_capacity "
+            f"{cfg.buffer_capacity} holds at most {replay_max(cfg)} sampleable timeslots, so no minibatch "
+            f"could ever be drawn; lower batch_size or raise buffer_capacity"
+        )
+    if cfg.warmup_timeslots > run_timeslots(cfg):
+        raise ValueError(
+            f"TrainConfig.warmup_timeslots ({cfg.warmup_timeslots}) is longer than the whole run: "
+            f"{run_timeslots(cfg)} timeslots ({run}), so the learner would never update; lower "
+            f"warmup_timeslots or raise episodes"
+        )
+    eligible, largest = _eligible_steps(cfg)
+    if cfg.batch_size > largest:
+        raise ValueError(
+            f"TrainConfig.batch_size ({cfg.batch_size}) is more than the replay ever holds in this run "
+            f"({largest} sampleable timeslots; {run}), so no minibatch could be drawn; lower batch_size or "
+            f"raise episodes"
+        )
+    if planned_updates(cfg) < 1:
+        raise ValueError(
+            f"TrainConfig.updates_per_timeslot ({cfg.updates_per_timeslot:g}) with warmup_timeslots "
+            f"{cfg.warmup_timeslots} and batch_size {cfg.batch_size} makes no update in this run: "
+            f"{eligible * E} timeslots are collected after the warm-up with a minibatch in the replay "
+            f"({run}); raise updates_per_timeslot or episodes, or lower warmup_timeslots"
+        )

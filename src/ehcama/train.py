@@ -38,18 +38,21 @@ from tqdm.auto import tqdm
 
 from ehcama import __version__
 from ehcama.agent import AgentController
-from ehcama.algos import Learner, build_learner, get_method
+from ehcama.algos import LEARNERS, Learner, build_learner, get_method
 from ehcama.buffer import GraphReplayBuffer, ReplayBatch
-from ehcama.config import TrainConfig
+from ehcama.config import TrainConfig, check_trainable
 from ehcama.envs.policies import make_policy
 from ehcama.envs.recon import ReconEnv, resolve_device
 from ehcama.errors import NonFiniteError
 from ehcama.evaluation import METRICS, run_episodes
 from ehcama.io import atomic_write_json, atomic_write_text, load_checkpoint, save_checkpoint
+from ehcama.locks import DirectoryLock
 from ehcama.rollout import Rollout, RolloutBatch
 from ehcama.stats import summarize
 
 log = logging.getLogger("ehcama.train")
+
+RUN_IN_USE_ADVICE = "another ehcama writes it; nothing was changed (`ehcama evaluate DIR` can read it meanwhile)"
 
 EVAL_SEED_OFFSET = 1_000_003
 """Evaluation environments use ``seed + EVAL_SEED_OFFSET``: never the training episodes."""
@@ -100,9 +103,11 @@ class Trainer:
     """
 
     def __init__(self, cfg: TrainConfig, run_dir: Path, progress: bool = True) -> None:
-        self.cfg = cfg
         self.spec = get_method(cfg.method)
+        check_trainable(cfg, off_policy=LEARNERS[self.spec.learner].off_policy)
+        self.cfg = cfg
         self.run_dir = Path(run_dir)
+        self._lock = DirectoryLock(self.run_dir, "run directory", advice=RUN_IN_USE_ADVICE)
         self.progress = progress
         self.device = resolve_device(cfg.device)
         if cfg.threads:
@@ -296,10 +301,16 @@ class Trainer:
     def _prepare_dir(self, resume: bool) -> bool:
         """Create (or, resuming, check) the run directory; True when a checkpoint is resumed."""
         config_path = self.run_dir / "config.json"
-        if resume:
-            if not config_path.is_file():
-                raise ValueError(f"{self.run_dir} is not a run directory (no config.json)")
-        elif config_path.exists():
+        if resume and not config_path.is_file():
+            raise ValueError(f"{self.run_dir} is not a run directory (no config.json)")
+        try:
+            self.run_dir.mkdir(parents=True, exist_ok=True)
+        except OSError as exc:
+            raise ValueError(f"cannot write the run directory {self.run_dir}: {exc.strerror}") from None
+        # One writer per run directory: taken before anything in it is read or written, held
+        # until train() returns; a second writer is refused here and has changed nothing.
+        self._lock.acquire()
+        if not resume and config_path.exists():
             raise ValueError(f"{self.run_dir} already holds a run; choose another --out or --resume it")
         try:
             (self.run_dir / "checkpoints").mkdir(parents=True, exist_ok=True)
@@ -350,7 +361,19 @@ class Trainer:
     # ------------------------------------------------------------------ the loop
     def train(self, resume: bool = False) -> dict[str, Any]:
         """Run the whole budget (or, with ``resume``, continue from the last checkpoint);
-        returns the final evaluation (also written to eval.json)."""
+        returns the final evaluation (also written to eval.json).
+
+        Holds the run directory's lock (:class:`~ehcama.locks.DirectoryLock`) throughout.
+
+        Raises:
+            ehcama.locks.DirectoryInUse: another process is writing the run directory.
+        """
+        try:
+            return self._train(resume)
+        finally:
+            self._lock.release()
+
+    def _train(self, resume: bool) -> dict[str, Any]:
         from torch.utils.tensorboard import SummaryWriter
 
         cfg = self.cfg

@@ -117,11 +117,11 @@ def test_controller_resets_hidden_state_each_episode_and_runs_at_1000_uavs(tmp_p
 
 
 def test_checkpoint_round_trip(tmp_path):
-    cfg = replace(preset("smoke"), device="cpu", episodes=4, eval_every=0, final_eval_episodes=2)
+    cfg = replace(preset("smoke"), device="cpu", episodes=8, eval_every=0, final_eval_episodes=2)
     trainer = Trainer(cfg, tmp_path / "run", progress=False)
     trainer.train()
     _, learner, payload = load_learner(tmp_path / "run")
-    assert payload["counters"]["episodes"] == 4
+    assert payload["counters"]["episodes"] == 8
     for a, b in zip(learner.state_dict().values(), trainer.learner.state_dict().values(), strict=True):
         torch.testing.assert_close(a, b)
 
@@ -145,7 +145,7 @@ def test_same_seed_same_run(tmp_path):
 
 
 def test_run_directory_contents(tmp_path):
-    cfg = replace(preset("smoke"), device="cpu", episodes=4, final_eval_episodes=2, gif=True)
+    cfg = replace(preset("smoke"), device="cpu", episodes=8, final_eval_episodes=2, gif=True)
     Trainer(cfg, tmp_path / "run", progress=False).train()
     run = tmp_path / "run"
     for name in ("config.json", "train.log", "metrics.csv", "eval.csv", "eval.json", "eval.md",

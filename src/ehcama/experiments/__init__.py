@@ -22,21 +22,25 @@ from ehcama.experiments.plan import (
     make_plan,
 )
 from ehcama.experiments.results import write_results
-from ehcama.experiments.runner import run_plan
+from ehcama.experiments.runner import check_options, experiment_lock, run_locked, run_plan
 from ehcama.experiments.trial import execute_trial
 
 
 def run_experiment(plan: ExperimentPlan, out: Path, **options: Any) -> dict[str, Any]:
     """Run ``plan`` into ``out`` (see :func:`run_plan` for the options), then write its result
     files and figure from the trial directories; returns the run summary with ``results``."""
-    summary = run_plan(plan, Path(out), **options)
-    summary["results"] = write_results(plan, Path(out))
-    summary["figures"], summary["figure_error"] = [], None
-    if summary["results"]["rows"]:
-        try:
-            summary["figures"] = draw(Path(out), (plan.experiment,))
-        except ValueError as exc:  # e.g. no transferred policy finished: the trial errors say why
-            summary["figure_error"] = str(exc)
+    opts = {"backend": "ray", "cpus_per_trial": 1.0, "gpus_per_trial": 0.0, "address": None, "max_concurrent": 0,
+            "verbose": 1, "echo": print, **options}  # fmt: skip
+    check_options(**opts)
+    with experiment_lock(Path(out)):  # the grid and the result files, by one driver
+        summary = run_locked(plan, Path(out), **opts)
+        summary["results"] = write_results(plan, Path(out))
+        summary["figures"], summary["figure_error"] = [], None
+        if summary["results"]["rows"]:
+            try:
+                summary["figures"] = draw(Path(out), (plan.experiment,))
+            except ValueError as exc:  # e.g. no transferred policy finished: the trial errors say why
+                summary["figure_error"] = str(exc)
     return summary
 
 

@@ -29,8 +29,8 @@ import json
 from dataclasses import dataclass, field
 from typing import Any
 
-from ehcama.algos import METHODS, get_method
-from ehcama.config import PRESETS, TrainConfig, preset
+from ehcama.algos import LEARNERS, METHODS, get_method
+from ehcama.config import PRESETS, TrainConfig, check_trainable, preset
 
 EXPERIMENTS: tuple[str, ...] = ("scalability", "transfer", "ablation")
 
@@ -148,7 +148,9 @@ def train_config(preset_name: str, method: str, uavs: int, seed: int, overrides:
     overrides, then the user's."""
     cfg = preset(preset_name, method=method, num_uavs=uavs, seed=seed)
     cfg = cfg.with_overrides(BUDGETS[preset_name].overrides)
-    return cfg.with_overrides(overrides) if overrides else cfg
+    cfg = cfg.with_overrides(overrides) if overrides else cfg
+    check_trainable(cfg, off_policy=LEARNERS[get_method(method).learner].off_policy)  # before any trial starts
+    return cfg
 
 
 def make_plan(

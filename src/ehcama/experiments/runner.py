@@ -18,6 +18,8 @@ import json
 import math
 import os
 import time
+from collections.abc import Iterator
+from contextlib import contextmanager
 from pathlib import Path
 from typing import Any
 
@@ -25,6 +27,13 @@ from ehcama import __version__
 from ehcama.experiments.plan import ExperimentPlan, TrialSpec
 from ehcama.experiments.trial import execute_trial, is_finished, store_result
 from ehcama.io import atomic_write_json
+from ehcama.locks import DirectoryLock
+
+TRIAL_RETRIES = 2
+"""Ray Tune retries of a trial whose worker or node died (each resumes from the trial's last
+checkpoint); a trial that fails more often is reported failed, and the next run retries it."""
+
+EXPERIMENT_IN_USE_ADVICE = "another `ehcama experiment` runs into it; nothing was changed: wait for it to end or give another --out"
 
 
 def trial_dir(out: Path, spec: TrialSpec) -> Path:
@@ -106,7 +115,7 @@ def _run_tune(pending: list[TrialSpec], out: Path, name: str, cpus: float, gpus:
                      "gpus": gpus},
         tune_config=tune.TuneConfig(max_concurrent_trials=max_concurrent or None, trial_dirname_creator=lambda t: t.config["trial"]),
         run_config=tune.RunConfig(name=name, storage_path=str((out / "ray").resolve()), verbose=verbose,
-                                  failure_config=tune.FailureConfig(max_failures=1)),
+                                  failure_config=tune.FailureConfig(max_failures=TRIAL_RETRIES)),
     )  # fmt: skip
     grid = tuner.fit()
     errors = []
@@ -119,8 +128,46 @@ def _run_tune(pending: list[TrialSpec], out: Path, name: str, cpus: float, gpus:
         if result.error is not None:
             errors.append(_error_line(key, result.error))
         elif result.metrics and "result_json" in result.metrics:
-            store_result(trial_dir(out, TrialSpec.from_dict(specs[key])), json.loads(result.metrics["result_json"]))
+            try:
+                store_result(trial_dir(out, TrialSpec.from_dict(specs[key])), json.loads(result.metrics["result_json"]))
+            except ValueError as exc:  # e.g. its directory is still held by a lost worker: retried next run
+                errors.append(_error_line(key, exc))
     return errors
+
+
+def check_options(backend: str = "ray", cpus_per_trial: float = 1.0, gpus_per_trial: float = 0.0,
+                  address: str | None = None, **_: Any) -> None:  # fmt: skip
+    """Refuse bad runner options (one line naming the option) before anything is written."""
+    if backend not in ("ray", "local"):
+        raise ValueError(f"backend must be 'ray' or 'local', got {backend!r}")
+    if not (isinstance(cpus_per_trial, int | float) and math.isfinite(cpus_per_trial) and cpus_per_trial > 0):
+        raise ValueError(f"cpus-per-trial must be a finite number > 0, got {cpus_per_trial!r}")
+    if not (isinstance(gpus_per_trial, int | float) and math.isfinite(gpus_per_trial) and gpus_per_trial >= 0):
+        raise ValueError(f"gpus-per-trial must be a finite number >= 0, got {gpus_per_trial!r}")
+    if backend == "local" and (address or gpus_per_trial):
+        raise ValueError("--backend local runs in this process: --address and --gpus-per-trial need --backend ray")
+    if backend == "ray":
+        _import_ray()
+
+
+@contextmanager
+def experiment_lock(out: Path) -> Iterator[None]:
+    """Create ``out`` and hold its lock: one driver per experiment directory.
+
+    A second driver is refused (one line naming the directory and the holder), rather than made
+    to wait or to share the grid: the driver rewrites the experiment's result files from every
+    trial directory and schedules its grid on Ray without knowing of another driver's, so two
+    of them would race for the same trials and the same files; a refusal says so at once, where
+    a wait would block a terminal for hours without a word. The trials themselves are locked in
+    the processes that run them (:func:`~ehcama.experiments.trial.trial_lock`).
+    """
+    out = Path(out)
+    try:
+        (out / "trials").mkdir(parents=True, exist_ok=True)
+    except OSError as exc:
+        raise ValueError(f"cannot write the experiment directory {out}: {exc.strerror}") from None
+    with DirectoryLock(out, "experiment directory", advice=EXPERIMENT_IN_USE_ADVICE):
+        yield
 
 
 def run_plan(
@@ -134,26 +181,23 @@ def run_plan(
     verbose: int = 1,
     echo: Any = print,
 ) -> dict[str, Any]:
-    """Run the unfinished trials of ``plan`` into ``out`` and record the experiment.
+    """Run the unfinished trials of ``plan`` into ``out`` and record the experiment, holding the
+    experiment directory's lock (:func:`experiment_lock`).
 
     Returns ``{"trials", "skipped", "ran", "errors", "wall_s"}`` (also in ``out/<experiment>.json``
     next to the plan, versions and options).
+
+    Raises:
+        ehcama.locks.DirectoryInUse: another driver runs an experiment into ``out``.
     """
-    if backend not in ("ray", "local"):
-        raise ValueError(f"backend must be 'ray' or 'local', got {backend!r}")
-    if not (isinstance(cpus_per_trial, int | float) and math.isfinite(cpus_per_trial) and cpus_per_trial > 0):
-        raise ValueError(f"cpus-per-trial must be a finite number > 0, got {cpus_per_trial!r}")
-    if not (isinstance(gpus_per_trial, int | float) and math.isfinite(gpus_per_trial) and gpus_per_trial >= 0):
-        raise ValueError(f"gpus-per-trial must be a finite number >= 0, got {gpus_per_trial!r}")
-    if backend == "local" and (address or gpus_per_trial):
-        raise ValueError("--backend local runs in this process: --address and --gpus-per-trial need --backend ray")
-    if backend == "ray":
-        _import_ray()
-    out = Path(out)
-    try:
-        (out / "trials").mkdir(parents=True, exist_ok=True)
-    except OSError as exc:
-        raise ValueError(f"cannot write the experiment directory {out}: {exc.strerror}") from None
+    check_options(backend, cpus_per_trial, gpus_per_trial, address)
+    with experiment_lock(out):
+        return run_locked(plan, Path(out), backend, cpus_per_trial, gpus_per_trial, address, max_concurrent, verbose, echo)
+
+
+def run_locked(plan: ExperimentPlan, out: Path, backend: str, cpus_per_trial: float, gpus_per_trial: float,
+               address: str | None, max_concurrent: int, verbose: int, echo: Any) -> dict[str, Any]:  # fmt: skip
+    """:func:`run_plan` for a caller that holds ``out``'s lock."""
     pending = [s for s in plan.trials if not is_finished(s, trial_dir(out, s))]
     skipped = len(plan.trials) - len(pending)
     echo(f"{plan.experiment} ({plan.preset}): {len(plan.trials)} trials, {skipped} already finished, {len(pending)} to run")

@@ -28,7 +28,13 @@ import torch
 from ehcama.evaluation import METRICS, run_episodes
 from ehcama.experiments.plan import TrialSpec
 from ehcama.io import atomic_write_json
+from ehcama.locks import DirectoryLock
 from ehcama.train import EVAL_SEED_OFFSET, resume, train
+
+TRIAL_LOCK_WAIT_S = 120.0
+"""How long a trial waits for the process that holds its directory (see :func:`trial_lock`)."""
+
+TRIAL_IN_USE_ADVICE = "run the experiment again once it has ended"
 
 ROW_FIELDS: tuple[str, ...] = (
     "method", "trained_uavs", "eval_uavs", "seed", *METRICS,
@@ -97,19 +103,42 @@ def _evaluate(spec: TrialSpec, run_dir: Path, uavs: int, episodes: int, device: 
             **{m: float(np.mean(per_episode[m])) for m in METRICS}}  # fmt: skip
 
 
-def execute_trial(spec: TrialSpec, trial_dir: Path, threads: int = 0) -> dict[str, Any]:
+def execute_trial(spec: TrialSpec, trial_dir: Path, threads: int = 0, wait: float = TRIAL_LOCK_WAIT_S) -> dict[str, Any]:
     """Run what is missing of ``spec`` in ``trial_dir`` and return its result (also written to
     ``result.json``): ``{"key", "rows": [ROW_FIELDS dicts], "curve": [CURVE_FIELDS dicts]}``.
 
     ``threads`` (0: leave as is) sets torch's intra-op threads for the trial and restores them
-    after, so that a trial run in the caller's process leaves its numerics unchanged."""
+    after, so that a trial run in the caller's process leaves its numerics unchanged. The trial
+    directory's lock is held throughout (see :func:`trial_lock`; ``wait`` seconds to get it), and
+    the run's own lock while it trains, both in the process that runs the trial."""
     previous = torch.get_num_threads()
     if threads:
         torch.set_num_threads(threads)
+    trial_dir = Path(trial_dir)
     try:
-        return _execute(spec, Path(trial_dir))
+        trial_dir.mkdir(parents=True, exist_ok=True)
+    except OSError as exc:
+        raise ValueError(f"cannot write the trial directory {trial_dir}: {exc.strerror}") from None
+    try:
+        with trial_lock(trial_dir, wait):
+            return _execute(spec, trial_dir)
     finally:
         torch.set_num_threads(previous)
+
+
+def trial_lock(trial_dir: Path, wait: float = TRIAL_LOCK_WAIT_S) -> DirectoryLock:
+    """The held lock of a trial directory (its owner trains and evaluates it), taken within
+    ``wait`` seconds.
+
+    Only one driver runs an experiment directory at a time, so the trial lock is held elsewhere
+    only by a worker that outlived its driver (killed; Ray ends its workers within seconds) or a
+    first attempt that still runs when Ray retries a trial: waiting for it, then continuing from
+    what it left (its checkpoint, its result), never trains a trial twice.
+
+    Raises:
+        ehcama.locks.DirectoryInUse: still held after ``wait`` seconds.
+    """
+    return DirectoryLock(trial_dir, "trial directory", advice=TRIAL_IN_USE_ADVICE).acquire(wait=wait)
 
 
 def _execute(spec: TrialSpec, trial_dir: Path) -> dict[str, Any]:
@@ -145,13 +174,14 @@ def merge_rows(old: list[dict[str, Any]], new: list[dict[str, Any]]) -> list[dic
     return [by_n[n] for n in sorted(by_n)]
 
 
-def store_result(trial_dir: Path, result: dict[str, Any]) -> None:
+def store_result(trial_dir: Path, result: dict[str, Any], wait: float = TRIAL_LOCK_WAIT_S) -> None:
     """Merge a result that came back from a trial run elsewhere (a cluster node without shared
     storage) into this trial directory's."""
-    existing = read_result(trial_dir)
-    if existing is not None:
-        result = {**result, "rows": merge_rows(existing["rows"], result["rows"])}
-        if existing == result:
-            return
     Path(trial_dir).mkdir(parents=True, exist_ok=True)
-    atomic_write_json(result_path(trial_dir), result)
+    with trial_lock(Path(trial_dir), wait):
+        existing = read_result(trial_dir)
+        if existing is not None:
+            result = {**result, "rows": merge_rows(existing["rows"], result["rows"])}
+            if existing == result:
+                return
+        atomic_write_json(result_path(trial_dir), result)
