@@ -129,9 +129,21 @@ def write_results(plan: ExperimentPlan, out: Path) -> dict[str, Any]:
     rows, curves, missing = collect(plan, out)
     out = Path(out)
     paths = {"csv": out / f"{plan.experiment}.csv", "md": out / f"{plan.experiment}.md"}
-    atomic_write_text(paths["csv"], _csv(rows, ROW_FIELDS))
+    write_result_file(paths["csv"], _csv(rows, ROW_FIELDS))
     if plan.experiment == "ablation":
         paths["curves"] = out / "ablation_curves.csv"
-        atomic_write_text(paths["curves"], _csv(curves, CURVE_FIELDS))
-    atomic_write_text(paths["md"], markdown(plan, rows, curves if plan.experiment == "ablation" else []))
+        write_result_file(paths["curves"], _csv(curves, CURVE_FIELDS))
+    write_result_file(paths["md"], markdown(plan, rows, curves if plan.experiment == "ablation" else []))
     return {"rows": len(rows), "missing": missing, "paths": paths}
+
+
+def write_result_file(path: Path, text: str) -> None:
+    """Write a result file atomically; a failed write (a full disk) leaves the last good file
+    and no temp file, and is reported as one line."""
+    try:
+        atomic_write_text(path, text)
+    except OSError as exc:
+        raise ValueError(
+            f"cannot write {path}: {exc.strerror}; the last good file is intact, and the same command "
+            f"writes it again (finished trials are kept)"
+        ) from None

@@ -26,7 +26,6 @@ from typing import Any
 from ehcama import __version__
 from ehcama.experiments.plan import ExperimentPlan, TrialSpec
 from ehcama.experiments.trial import execute_trial, is_finished, store_result
-from ehcama.io import atomic_write_json
 from ehcama.locks import DirectoryLock
 
 TRIAL_RETRIES = 2
@@ -214,7 +213,9 @@ def run_locked(plan: ExperimentPlan, out: Path, backend: str, cpus_per_trial: fl
     record["runs"].append({"finished": time.strftime("%Y-%m-%dT%H:%M:%S"), "backend": backend, "ran": len(pending),
                            "skipped": skipped, "errors": errors, "wall_s": round(wall, 1),
                            "cpus_per_trial": cpus_per_trial, "gpus_per_trial": gpus_per_trial})  # fmt: skip
-    atomic_write_json(out / f"{plan.experiment}.json", record)
+    from ehcama.experiments.results import write_result_file
+
+    write_result_file(out / f"{plan.experiment}.json", json.dumps(record, indent=2, sort_keys=True) + "\n")
     return {"trials": len(plan.trials), "skipped": skipped, "ran": len(pending), "errors": errors, "wall_s": wall}
 
 
