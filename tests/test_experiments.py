@@ -173,6 +173,8 @@ def test_smoke_experiments_through_ray_share_runs_and_redraw_from_files(tmp_path
         (["experiment", "ablation", "--uavs", "10"], "ablation runs at one team size"),
         (["experiment", "scalability", "--cpus-per-trial", "inf"], "cpus-per-trial must be a finite number > 0"),
         (["experiment", "scalability", "--backend", "local", "--address", "x:1"], "--backend local runs in this process"),
+        (["experiment", "scalability", "--preset", "smoke", "--set", "batch_size=100000"], "TrainConfig.batch_size (100000) is larger than the replay"),
+        (["experiment", "ablation", "--preset", "smoke", "--set", "rollout_length=1000"], "TrainConfig.rollout_length (1000) is longer than the run"),
     ],
 )
 def test_bad_experiment_input_is_one_line(args, message, capsys, tmp_path, monkeypatch):

@@ -1,10 +1,10 @@
 """Faults injected into experiment grids, with nothing lost and nothing done twice.
 
-(a) the driver SIGKILLed mid-grid and the command run again; (b) a trial's Ray worker killed:
-Tune retries it from its checkpoint; (c) a full disk while the result files are written; (d) a
-real two-node Ray cluster on the loopback interface (``ray start --head`` and ``ray start
---address``, each with its own temp dir), the grid run through ``RAY_ADDRESS``, one node killed
-mid-grid. The kills happen at known points: ``tests/fault_hook/sitecustomize.py``, on the
+(a) the driver SIGKILLed mid-grid and the command run again; (c) a full disk while the result
+files are written; (d) a real two-node Ray cluster on loopback addresses (``ray start --head``
+and ``ray start --address``, each with its own temp dir), the grid run through ``RAY_ADDRESS``,
+the second node killed mid-grid and, (b), the worker of the trial on the head node SIGKILLed:
+Tune retries both (a bounded number of times) and each resumes from its checkpoint. The kills happen at known points: ``tests/fault_hook/sitecustomize.py``, on the
 subprocesses' ``PYTHONPATH``, makes a trainer kill itself or pause right after a checkpoint.
 """
 
@@ -96,23 +96,6 @@ def test_a_driver_killed_mid_grid_continues_where_it_stopped(tmp_path, capsys, r
     assert files(out / "trials" / first) == finished  # the finished trial is kept as it was
     assert f"resumed {plan().trials[1].method} at 4 episodes" in log(out, second)
     assert [started(log(out, k)) for k in (first, second)] == [1, 1]  # none trained twice
-    assert results(out) == results(reference)
-
-
-# ---------------------------------------------------------------------------- (b) a Ray worker
-@pytest.mark.slow
-def test_a_killed_ray_worker_is_retried_from_its_checkpoint(tmp_path, reference):
-    pytest.importorskip("ray")
-    victim = keys()[0]
-    out, control = tmp_path / "exp", tmp_path / "control"
-    control.mkdir()
-    (control / f"kill-{victim}").touch()  # the worker training this trial dies after its first checkpoint
-    proc = subprocess.run([sys.executable, "-m", "ehcama.cli", *GRID, "--out", str(out)],
-                          env=fault_env(control), capture_output=True, text=True, timeout=300)  # fmt: skip
-    assert proc.returncode == 0, proc.stderr[-1500:]
-    assert int((control / f"killed-{victim}").read_text()) > 0  # the worker did die
-    assert "2 trials, 0 already finished, 2 to run" in proc.stdout
-    assert "resumed" in log(out, victim) and started(log(out, victim)) == 1
     assert results(out) == results(reference)
 
 
@@ -261,22 +244,15 @@ def test_a_grid_on_a_two_node_cluster_survives_a_lost_node_and_a_killed_worker(t
     env = fault_env(control, RAY_AUTH_TOKEN=secrets.token_hex(32), RAY_health_check_period_ms="500",
                     RAY_health_check_timeout_ms="500", RAY_health_check_failure_threshold="3")  # fmt: skip
     env.pop("RAY_ADDRESS", None)
-    started_at = time.monotonic()
     cluster = Cluster(env)
     try:
-        driver_env = {**env, "RAY_ADDRESS": cluster.address}
-        # 1. the smoke grid through RAY_ADDRESS: the same result files as without Ray
-        first = tmp_path / "first"
-        proc = subprocess.run([sys.executable, "-m", "ehcama.cli", *GRID, "--out", str(first)], env=driver_env,
-                              capture_output=True, text=True, timeout=300)  # fmt: skip
-        assert proc.returncode == 0, proc.stderr[-1500:]
-        assert results(first) == results(reference)
-
-        # 2. again into a new directory; both trials pause after their first checkpoint, one on
-        # each node; then the second node is killed and the head node's worker too
+        # The smoke grid through RAY_ADDRESS. Both trials pause after their first checkpoint, one
+        # on each node (one CPU each); then the second node is killed, and (b) the worker of the
+        # trial on the head node too.
         (control / "pause").touch()
         out = tmp_path / "exp"
-        driver = subprocess.Popen([sys.executable, "-m", "ehcama.cli", *GRID, "--out", str(out)], env=driver_env,
+        driver = subprocess.Popen([sys.executable, "-m", "ehcama.cli", *GRID, "--out", str(out)],
+                                  env={**env, "RAY_ADDRESS": cluster.address},
                                   stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)  # fmt: skip
         try:
             paused = {k: control / f"paused-{k}" for k in keys()}
@@ -291,7 +267,7 @@ def test_a_grid_on_a_two_node_cluster_survives_a_lost_node_and_a_killed_worker(t
             assert len(on_node) == len(on_head) == 1, (workers, node)  # one CPU per node: one trial each
             killed = cluster.kill_node()
             assert workers[on_node[0]] in killed
-            os.kill(workers[on_head[0]], signal.SIGKILL)  # (b) on the cluster: a worker dies on a live node
+            os.kill(workers[on_head[0]], signal.SIGKILL)  # (b): a worker dies on a live node
             (control / "go").touch()
             stdout, stderr = driver.communicate(timeout=300)
         finally:
@@ -300,9 +276,10 @@ def test_a_grid_on_a_two_node_cluster_survives_a_lost_node_and_a_killed_worker(t
         assert driver.returncode == 0, stderr[-1500:]
         for key in keys():  # both resumed from their checkpoints; none started twice
             assert "resumed" in log(out, key) and started(log(out, key)) == 1, log(out, key)
-        assert results(out) == results(reference)  # nothing lost
+        assert results(out) == results(reference)  # nothing lost: the files of an uninterrupted grid
         assert not any(_alive(p) for p in killed)
     finally:
-        cluster.stop()
+        stopping = time.monotonic()
+        cluster.stop(timeout=20)
+    assert time.monotonic() - stopping < 30
     assert not cluster.pids("head") and not cluster.pids("node")
-    assert time.monotonic() - started_at < 600

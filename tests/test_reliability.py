@@ -106,6 +106,94 @@ def test_resume_without_the_replay_continues_and_says_so(tmp_path, caplog):
     assert "not an exact resume" in caplog.text
 
 
+# ---------------------------------------------------------------------------- one writer
+def files(directory: Path) -> dict[str, bytes]:
+    return {str(p.relative_to(directory)): p.read_bytes() for p in sorted(directory.rglob("*")) if p.is_file()}
+
+
+def test_a_run_in_use_refuses_a_second_writer_and_can_still_be_evaluated(tmp_path, capsys, reference_run):
+    run = tmp_path / "run"
+    proc = subprocess.Popen([sys.executable, "-m", "ehcama.cli", "train", *SMOKE_ARGS, "--out", str(run)],
+                            stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)  # fmt: skip
+    checkpoint = run / "checkpoints" / "last.pt"
+    deadline = time.monotonic() + 120
+    while time.monotonic() < deadline and proc.poll() is None and not checkpoint.is_file():
+        time.sleep(0.02)
+    os.kill(proc.pid, signal.SIGSTOP)  # holds still (and holds its lock) while it is checked
+    try:
+        assert proc.poll() is None, f"the run ended too early: {proc.stderr.read().decode()[-500:]}"
+        before = files(run)
+        code, _, err = run_cli(capsys, "train", "--resume", str(run), "--no-progress")
+        assert code == 2 and err.startswith("ehcama: error: ") and err.count("\n") == 1, err
+        assert f"run directory {run} is in use by process {proc.pid} on host " in err and "nothing was changed" in err
+        assert files(run) == before  # the refused writer changed nothing
+        code, out, err = run_cli(capsys, "evaluate", str(run), "--episodes", "2", "--json")  # readers need no lock
+        assert code == 0 and json.loads(out)["cfe"] >= 0, err
+        assert files(run) == before
+    finally:
+        os.kill(proc.pid, signal.SIGCONT)
+    assert proc.wait(timeout=300) == 0, proc.stderr.read().decode()[-500:]
+    assert results(run) == results(reference_run)  # the run in use went on undisturbed
+    assert rows(run / "metrics.csv") == rows(reference_run / "metrics.csv")
+
+
+def test_a_lock_lives_exactly_as_long_as_its_process(tmp_path):
+    from ehcama.locks import DirectoryInUse, DirectoryLock
+
+    holder = subprocess.Popen(
+        [sys.executable, "-c", "import sys, time; from ehcama.locks import DirectoryLock; "
+         f"lock = DirectoryLock({str(tmp_path)!r}).acquire(); print('locked', flush=True); time.sleep(120)"],
+        stdout=subprocess.PIPE, text=True,
+    )  # fmt: skip
+    try:
+        assert holder.stdout.readline().strip() == "locked"
+        start = time.monotonic()
+        with pytest.raises(DirectoryInUse, match=f"is in use by process {holder.pid} on host "):
+            DirectoryLock(tmp_path, "run directory").acquire(wait=0.5)
+        assert time.monotonic() - start >= 0.5  # it waited as long as asked
+    finally:
+        holder.kill()  # SIGKILL: no chance to clean up
+        holder.wait()
+    lock = DirectoryLock(tmp_path, "run directory").acquire()  # free at once: never a stale lock
+    assert json.loads((tmp_path / ".lock").read_text())["pid"] == os.getpid()
+    with pytest.raises(DirectoryInUse, match=f"process {os.getpid()}"):  # another writer in this process too
+        DirectoryLock(tmp_path).acquire()
+    lock.release()
+    assert (tmp_path / ".lock").read_text() == ""  # released: no holder named
+    DirectoryLock(tmp_path).acquire().release()
+
+
+def test_a_second_experiment_driver_is_refused_and_changes_nothing(tmp_path, capsys):
+    from ehcama.experiments.runner import experiment_lock
+
+    out = tmp_path / "exp"
+    args = ["experiment", "scalability", "--preset", "smoke", "--methods", "sac", "--uavs", "4", "--seeds", "0",
+            "--backend", "local", "--out", str(out)]  # fmt: skip
+    with experiment_lock(out):  # the first driver
+        before = files(out)
+        code, _, err = run_cli(capsys, *args)
+        assert files(out) == before and not list((out / "trials").iterdir())
+    assert code == 2 and err.startswith("ehcama: error: ") and err.count("\n") == 1, err
+    assert f"experiment directory {out} is in use by process {os.getpid()}" in err and "another `ehcama experiment`" in err
+
+
+def test_a_trial_held_elsewhere_is_waited_for_and_never_written_twice(tmp_path):
+    import threading
+
+    from ehcama.experiments.trial import read_result, store_result, trial_lock
+    from ehcama.locks import DirectoryInUse
+
+    result = {"key": "k", "rows": [{"method": "sac", "eval_uavs": 4, "cfe": 0.5}], "curve": []}
+    held = trial_lock(tmp_path, wait=0)  # e.g. a worker of a killed driver, still finishing
+    with pytest.raises(DirectoryInUse, match="trial directory .* is in use by process"):
+        store_result(tmp_path, result, wait=0.3)
+    assert read_result(tmp_path) is None  # refused: nothing written
+    threading.Timer(0.5, held.release).start()
+    start = time.monotonic()
+    store_result(tmp_path, result, wait=30)  # waits for the holder, then writes
+    assert time.monotonic() - start >= 0.4 and read_result(tmp_path)["rows"] == result["rows"]
+
+
 # ---------------------------------------------------------------------------- checkpoints
 class Hostile:
     """Unpickling this would create a file: a stand-in for arbitrary code execution."""
@@ -301,6 +389,22 @@ BAD_CLI = [
     (["render", "--policy", "hover", "--uavs", "0"], "--uavs must be an integer >= 1"),
     (["render", "--policy", "hover", "--out", "frames.png"], "--out must end in .gif"),
     (["render", "--policy", "hover", "--out", "no/such/dir/x.gif"], "does not exist"),
+    # configs that could not do what they say: refused before any run directory is made
+    (["train", "--preset", "smoke", "--set", "batch_size=100000"],
+     "TrainConfig.batch_size (100000) is larger than the replay: buffer_capacity 400 holds at most 396"),
+    (["train", "--preset", "smoke", "--set", "buffer_capacity=1000", "--set", "batch_size=350", "--set", "warmup_timeslots=0"],
+     "TrainConfig.batch_size (350) is more than the replay ever holds in this run (300 sampleable timeslots"),
+    (["train", "--preset", "smoke", "--set", "warmup_timeslots=301"],
+     "TrainConfig.warmup_timeslots (301) is longer than the whole run: 300 timeslots"),
+    (["train", "--preset", "smoke", "--set", "updates_per_timeslot=0.001"],
+     "TrainConfig.updates_per_timeslot (0.001) with warmup_timeslots 100 and batch_size 16 makes no update"),
+    (["train", "--preset", "smoke", "--episodes", "4"], "TrainConfig.eval_every (8) is longer than the run (episodes 4)"),
+    (["train", "--preset", "smoke", "--set", "checkpoint_every=13"],
+     "TrainConfig.checkpoint_every (13) is longer than the run (episodes 12): no periodic checkpoint"),
+    (["train", "--preset", "smoke", "--method", "variant-b", "--set", "rollout_length=76"],
+     "TrainConfig.rollout_length (76) is longer than the run: each environment collects 75 timeslots"),
+    (["train", "--preset", "quick", "--set", "buffer_capacity=1600", "--set", "batch_size=1590"],
+     "TrainConfig.batch_size (1590) is larger than the replay: buffer_capacity 1600 holds at most 1584"),
 ]
 
 
