@@ -10,6 +10,7 @@ subprocesses' ``PYTHONPATH``, makes a trainer kill itself or pause right after a
 
 from __future__ import annotations
 
+import contextlib
 import csv
 import errno
 import os
@@ -178,10 +179,8 @@ def _tree(marker: str) -> list[int]:
 
 def _kill(pids: list[int], sig: int) -> None:
     for pid in pids:
-        try:
+        with contextlib.suppress(ProcessLookupError):
             os.kill(pid, sig)
-        except ProcessLookupError:
-            pass
 
 
 def _alive(pid: int) -> bool:

@@ -30,6 +30,7 @@ close-on-exec, so processes started by ``subprocess`` (Ray's daemons among them)
 
 from __future__ import annotations
 
+import contextlib
 import errno
 import fcntl
 import json
@@ -123,10 +124,8 @@ class DirectoryLock:
         handle, self._handle = self._handle, None
         if handle is None:
             return
-        try:
+        with contextlib.suppress(OSError):  # a full or read-only disk must not keep the lock
             os.ftruncate(handle.fileno(), 0)  # no holder any more; the next one writes itself
-        except OSError:
-            pass  # a full or read-only disk must not keep the lock: closing releases it
         handle.close()
 
     @staticmethod

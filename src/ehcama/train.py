@@ -58,6 +58,12 @@ EVAL_SEED_OFFSET = 1_000_003
 """Evaluation environments use ``seed + EVAL_SEED_OFFSET``: never the training episodes."""
 
 
+def is_off_policy(method: str) -> bool:
+    """Whether ``method`` learns from the replay (as its learner class says) or on-policy."""
+    learner: type[Learner] = LEARNERS[get_method(method).learner]  # type: ignore[assignment]
+    return learner.off_policy
+
+
 class CsvLog:
     """Append-only CSV with a fixed header, flushed after each row."""
 
@@ -104,7 +110,7 @@ class Trainer:
 
     def __init__(self, cfg: TrainConfig, run_dir: Path, progress: bool = True) -> None:
         self.spec = get_method(cfg.method)
-        check_trainable(cfg, off_policy=LEARNERS[self.spec.learner].off_policy)
+        check_trainable(cfg, off_policy=is_off_policy(cfg.method))
         self.cfg = cfg
         self.run_dir = Path(run_dir)
         self._lock = DirectoryLock(self.run_dir, "run directory", advice=RUN_IN_USE_ADVICE)

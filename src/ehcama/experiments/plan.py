@@ -29,8 +29,9 @@ import json
 from dataclasses import dataclass, field
 from typing import Any
 
-from ehcama.algos import LEARNERS, METHODS, get_method
+from ehcama.algos import METHODS, get_method
 from ehcama.config import PRESETS, TrainConfig, check_trainable, preset
+from ehcama.train import is_off_policy
 
 EXPERIMENTS: tuple[str, ...] = ("scalability", "transfer", "ablation")
 
@@ -149,7 +150,7 @@ def train_config(preset_name: str, method: str, uavs: int, seed: int, overrides:
     cfg = preset(preset_name, method=method, num_uavs=uavs, seed=seed)
     cfg = cfg.with_overrides(BUDGETS[preset_name].overrides)
     cfg = cfg.with_overrides(overrides) if overrides else cfg
-    check_trainable(cfg, off_policy=LEARNERS[get_method(method).learner].off_policy)  # before any trial starts
+    check_trainable(cfg, off_policy=is_off_policy(method))  # refused before any trial starts
     return cfg
 
 
