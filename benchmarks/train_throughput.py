@@ -60,9 +60,10 @@ def matmul_rate(device: torch.device, size: int = 2048, repeats: int = 5) -> flo
 def measure(method: str, hidden: int, device: torch.device, repeats: int) -> dict[str, float]:
     heads = 4
     cfg = replace(preset("quick", method=method), hidden=hidden, heads=heads, device=str(device),
-                  warmup_timeslots=10**9, buffer_capacity=16 * 100 * 2)  # fmt: skip
+                  buffer_capacity=16 * 100 * 2)  # fmt: skip
     with tempfile.TemporaryDirectory() as tmp:
         trainer = Trainer(cfg, Path(tmp) / "run", progress=False)
+        trainer.cfg = replace(cfg, warmup_timeslots=10**9)  # collect without updates: they are timed alone
         rollout_length = cfg.rollout_length
         if trainer.rollout is not None:  # on-policy: keep collecting, time the update on one rollout
             trainer.rollout.length = 10**9

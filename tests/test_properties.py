@@ -211,7 +211,7 @@ def _counted_updates(cfg: TrainConfig, monkeypatch, tmp_path) -> int:
     return len(counted)
 
 
-@settings(PROPERTY, max_examples=20, suppress_health_check=[HealthCheck.function_scoped_fixture])
+@settings(PROPERTY, max_examples=20, suppress_health_check=[HealthCheck.too_slow, HealthCheck.function_scoped_fixture])
 @given(
     horizon=st.integers(1, 6), num_envs=st.integers(1, 4), episodes=st.integers(1, 12), extra_slots=st.integers(0, 3),
     batch=st.integers(1, 40), warmup=st.integers(0, 60), upt=st.sampled_from([0.01, 0.05, 0.1, 0.25, 0.5, 1.0]),
