@@ -208,7 +208,7 @@ def preset(name: str, method: str = "ehcama", num_uavs: int = 20, seed: int = 0)
 
 # ---------------------------------------------------------------------------- what a run will do
 # The rules below mirror the training loop (ehcama.train.Trainer.step and the replay's slot
-# ring, ehcama.buffer); tests/test_config_checks.py compares them with real runs.
+# ring, ehcama.buffer); tests/test_properties.py compares them with real runs.
 
 
 def run_rounds(cfg: TrainConfig) -> int:
