@@ -124,11 +124,11 @@ def test_controller_resets_hidden_state_each_episode_and_runs_at_1000_uavs(tmp_p
 
 
 def test_checkpoint_round_trip(tmp_path):
-    cfg = replace(preset("smoke"), device="cpu", episodes=4, eval_every=0, final_eval_episodes=2)
+    cfg = replace(preset("smoke"), device="cpu", episodes=8, eval_every=0, final_eval_episodes=2)
     trainer = Trainer(cfg, tmp_path / "run", progress=False)
     trainer.train()
     _, learner, payload = load_learner(tmp_path / "run")
-    assert payload["counters"]["episodes"] == 4
+    assert payload["counters"]["episodes"] == 8
     for a, b in zip(learner.state_dict().values(), trainer.learner.state_dict().values(), strict=True):
         torch.testing.assert_close(a, b)
 
@@ -152,7 +152,7 @@ def test_same_seed_same_run(tmp_path):
 
 
 def test_run_directory_contents(tmp_path):
-    cfg = replace(preset("smoke"), device="cpu", episodes=4, final_eval_episodes=2, gif=True)
+    cfg = replace(preset("smoke"), device="cpu", episodes=8, final_eval_episodes=2, gif=True)
     Trainer(cfg, tmp_path / "run", progress=False).train()
     run = tmp_path / "run"
     for name in ("config.json", "train.log", "metrics.csv", "eval.csv", "eval.json", "eval.md",
@@ -179,7 +179,7 @@ def test_ehcama_learns_beyond_its_untrained_self_and_random(tmp_path):
     cfg = replace(
         preset("quick"), device="cpu", env=ReconConfig(num_uavs=6), episodes=96, num_envs=8,
         hidden=32, batch_size=64, buffer_capacity=9600, updates_per_timeslot=0.1, warmup_timeslots=800,
-        adaptive_alpha=True, eval_every=0, final_eval_episodes=32, gif=False,
+        adaptive_alpha=True, eval_every=0, checkpoint_every=0, final_eval_episodes=32, gif=False,
     )  # fmt: skip
     runs = []
     for seed in (0, 1):  # one of two seeds: see SEEDS in tests/algos/test_learning.py
