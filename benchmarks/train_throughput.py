@@ -1,37 +1,63 @@
-"""Training throughput: timeslots/s including updates at the paper's ratio, updates/s, and the
-achieved FLOP rate of an update against the machine's measured matmul rate.
+"""Training throughput: the cost of one update on a replay like the one training sees, against a
+2048^3 float32 matmul timed in the same process, before and after a code change.
 
-For each method and width d (the paper's 256 and the quick preset's) at N = 20 UAVs: the collection step
-of ``num_envs`` environments (actor and both critics forward, env step, replay write) and one
-update (minibatch of 128 timeslots: target, critic and actor losses, backward, Adam, soft
-update) are timed separately (medians); timeslots/s at the ratio r updates per timeslot is
-``1 / (t_collect / num_envs + r * t_update)``, with r = 0.04 (the paper's ratio) for the
-off-policy learners and one update per rollout (``1 / (rollout_length * num_envs)``) for the
-on-policy Variant B, whose update is timed on one rollout. FLOPs of one update come from
-``torch.utils.flop_counter.FlopCounterMode`` (matmuls and attention, forward and backward);
-the reference is a large float32 matmul timed in the same run.
+For each method and width d (the paper's 256 and the quick preset's 64) at N = 20 UAVs, a fresh
+trainer (quick preset, 16 collection environments, minibatch 128 timeslots) fills its replay
+with whole episodes (100 timeslots of each of the 16 environments: 1,600 timeslots) of one of
+these policies, then one update (minibatch sampled from the replay: target, critic and actor
+losses, backward, clipping, Adam, soft update) is timed ``--repeats`` times:
 
-    python benchmarks/train_throughput.py [--methods ehcama,variant-a] [--device cpu]
+- ``untrained``: the trainer's own collection with its untrained networks, which is what the
+  warm-up stores: the untrained actor gives every UAV about the same action, so the swarm piles
+  up in a corner and every UAV observes most of the others (the densest graphs training sees);
+- ``random``: uniform actions (``ehcama.envs.policies`` ``random``), a swarm spread at random;
+- ``heuristic``: ``ehcama.envs.policies`` ``heuristic``, standing in for a trained policy: each
+  UAV flies to a PoI and hovers over it, as trained EHCAMA policies do.
+
+The critics' hidden states are those of the networks run on the stored actions, as in training.
+The on-policy Variant B is timed on its 20-timeslot rollout of the 16 environments (the last 20
+timeslots of the episode). Each update is timed right after one matmul of the reference, and
+``update / matmul`` is the median of those per-repeat ratios: the machine may be shared, and
+the ratio of two timings taken together moves less than either. ``edges`` is the mean number of
+UAVs and of PoIs each UAV observes per stored timeslot (itself included among the UAVs): an
+update's cost grows with it in the graph methods (the relative-position encoders work on the
+observation graph's edge list). FLOPs of one update come from
+``torch.utils.flop_counter.FlopCounterMode`` (matmuls and attention, forward and backward).
+
+Before and after: with ``--baseline REV`` (default: the revision before the update was made
+cheaper) each measurement runs twice, in two subprocesses started one after the other, one
+importing the package's ``src`` of ``REV`` (extracted with ``git archive`` into a temporary
+directory) and one the ``src`` next to this script; each process times its own matmul
+reference. ``--baseline none`` measures the current code only, in this process.
+
+    python benchmarks/train_throughput.py [--methods ehcama,sac] [--hidden 64,256]
+        [--fills untrained,random,heuristic] [--baseline REV|none] [--threads 1] [--device cpu]
 """
 
 from __future__ import annotations
 
 import argparse
+import json
+import os
 import statistics
+import subprocess
+import sys
+import tarfile
 import tempfile
 import time
 from dataclasses import replace
 from pathlib import Path
+from typing import Any
 
 import torch
-from torch.utils.flop_counter import FlopCounterMode
 
-from ehcama.algos import METHODS
-from ehcama.config import preset
-from ehcama.envs import resolve_device
-from ehcama.train import Trainer
-
+ROOT = Path(__file__).resolve().parents[1]
+BASELINE = "8439a0d"
+"""The last revision before the update was made cheaper (issue 13)."""
 PAPER_RATIO = 0.04
+FILLS = ("untrained", "random", "heuristic")
+EPISODE = 100
+"""Timeslots of one episode (the environment's default horizon)."""
 
 
 def _sync(device: torch.device) -> None:
@@ -39,80 +65,164 @@ def _sync(device: torch.device) -> None:
         torch.cuda.synchronize()
 
 
-def median_seconds(fn, repeats: int, device: torch.device) -> float:
-    times = []
-    for _ in range(repeats):
-        _sync(device)
-        t0 = time.perf_counter()
-        fn()
-        _sync(device)
-        times.append(time.perf_counter() - t0)
-    return statistics.median(times)
+def _timed(fn: Any, device: torch.device) -> float:
+    _sync(device)
+    t0 = time.perf_counter()
+    fn()
+    _sync(device)
+    return time.perf_counter() - t0
 
 
-def matmul_rate(device: torch.device, size: int = 2048, repeats: int = 5) -> float:
-    a = torch.randn(size, size, device=device)
-    b = torch.randn(size, size, device=device)
-    a @ b
-    return 2 * size**3 / median_seconds(lambda: a @ b, repeats, device)
+def forced_actions(trainer: Any, name: str) -> None:
+    """Make the trainer collect with the reference policy ``name`` instead of its own actor's
+    actions (the networks still run, so the stored hidden states are those of the networks on
+    the actions taken)."""
+    from ehcama.envs.policies import make_policy
+
+    policy = make_policy(name, seed=trainer.cfg.seed)
+    policy.reset(trainer.env)
+    learner = trainer.learner
+    if learner.off_policy:
+        learner.explore = lambda action, generator: policy.act(trainer._obs, trainer.env)
+        return
+    own = learner.collect_rollout
+
+    def collect_rollout(obs: Any, hidden: Any, generator: Any) -> Any:
+        _, _, new_hidden = own(obs, hidden, generator)
+        action = policy.act(obs, trainer.env)
+        return action, torch.atanh(action.clamp(-1 + 1e-6, 1 - 1e-6)), new_hidden
+
+    learner.collect_rollout = collect_rollout
 
 
-def measure(method: str, hidden: int, device: torch.device, repeats: int) -> dict[str, float]:
-    heads = 4
-    cfg = replace(preset("quick", method=method), hidden=hidden, heads=heads, device=str(device),
-                  warmup_timeslots=10**9, buffer_capacity=16 * 100 * 2)  # fmt: skip
+def measure(method: str, hidden: int, fill: str, device: torch.device, repeats: int, flops: bool) -> dict[str, float]:
+    """Fill a fresh trainer's replay (or rollout) with whole episodes of ``fill`` and time its update."""
+    from ehcama.config import preset
+    from ehcama.train import Trainer
+
+    cfg = replace(preset("quick", method=method), hidden=hidden, device=str(device),
+                  warmup_timeslots=10**9, buffer_capacity=2 * 16 * EPISODE)  # fmt: skip
+    a = torch.randn(2048, 2048, device=device)
+    b = torch.randn(2048, 2048, device=device)
     with tempfile.TemporaryDirectory() as tmp:
         trainer = Trainer(cfg, Path(tmp) / "run", progress=False)
-        rollout_length = cfg.rollout_length
-        if trainer.rollout is not None:  # on-policy: keep collecting, time the update on one rollout
-            trainer.rollout.length = 10**9
+        if fill != "untrained":
+            forced_actions(trainer, fill)
         trainer.start_collection()
-        for _ in range(rollout_length):  # fill the replay (or one rollout) without updates
-            trainer.step()
-        batch = trainer.rollout.batch() if trainer.rollout is not None else None
-        t_collect = median_seconds(trainer.step, repeats * 3, device)
+        if trainer.rollout is not None:  # on-policy: the update is timed on the episode's last rollout
+            trainer.rollout.length = 10**9
+        collect = []
+        for t in range(EPISODE):
+            if trainer.rollout is not None and t == EPISODE - cfg.rollout_length:
+                trainer.rollout.clear()
+            collect.append(_timed(trainer.step, device))
+        if trainer.rollout is not None:
+            batch = trainer.rollout.batch()
+            graphs = batch.obs
+            ratio = 1 / (cfg.rollout_length * cfg.num_envs)
+        else:
+            batch = None
+            graphs = trainer.buffer.get(torch.arange(len(trainer.buffer), device=device)).obs
+            ratio = PAPER_RATIO
+        edges_uav = graphs.obs_uav.sum(-1).float().mean().item() if graphs.obs_uav is not None else float("nan")
+        edges_poi = graphs.obs_poi.sum(-1).float().mean().item() if graphs.obs_poi is not None else float("nan")
 
         def update() -> None:
             trainer.update(batch)
 
-        update()
-        t_update = median_seconds(update, repeats, device)
-        with FlopCounterMode(display=False) as counter:
-            update()
-        flops = counter.get_total_flops()
-        ratio = PAPER_RATIO if batch is None else 1 / (rollout_length * cfg.num_envs)
+        update()  # warm-up (allocator, lazy initialisation)
+        a @ b
+        t_update, t_matmul, ratios = [], [], []
+        for _ in range(repeats):
+            t_matmul.append(_timed(lambda: a @ b, device))
+            t_update.append(_timed(update, device))
+            ratios.append(t_update[-1] / t_matmul[-1])
+        total_flops = float("nan")
+        if flops:
+            from torch.utils.flop_counter import FlopCounterMode
+
+            with FlopCounterMode(display=False) as counter:
+                update()
+            total_flops = counter.get_total_flops()
+    t_collect = statistics.median(collect[EPISODE // 2 :])
+    t_up = statistics.median(t_update)
     per_slot = t_collect / cfg.num_envs
     return {
+        "edges_uav": edges_uav,
+        "edges_poi": edges_poi,
         "collect_ms": t_collect * 1e3,
-        "update_ms": t_update * 1e3,
-        "updates_per_s": 1 / t_update,
+        "update_ms": t_up * 1e3,
+        "matmul_ms": statistics.median(t_matmul) * 1e3,
+        "update_over_matmul": statistics.median(ratios),
         "ratio": ratio,
-        "slots_per_s_paper_ratio": 1 / (per_slot + ratio * t_update),
-        "slots_per_s_collect_only": 1 / per_slot,
-        "gflop_per_update": flops / 1e9,
-        "gflops": flops / t_update / 1e9,
+        "slots_per_s": 1 / (per_slot + ratio * t_up),
+        "gflop_per_update": total_flops / 1e9,
     }
+
+
+def _extract(rev: str, into: Path) -> Path:
+    """``src`` of the git revision ``rev`` in ``into`` (``git archive``)."""
+    archive = into / "src.tar"
+    with open(archive, "wb") as handle:
+        subprocess.run(["git", "-C", str(ROOT), "archive", "--format=tar", rev, "src"], stdout=handle, check=True)
+    with tarfile.open(archive) as tar:
+        tar.extractall(into, filter="data")
+    return into / "src"
+
+
+def _worker(src: Path, args: argparse.Namespace, method: str, hidden: int, fill: str) -> dict[str, float]:
+    """Run one measurement in a subprocess that imports the package from ``src``."""
+    env = {**os.environ, "PYTHONPATH": str(src)}
+    cmd = [sys.executable, __file__, "--worker", "--methods", method, "--hidden", str(hidden), "--fills", fill,
+           "--device", args.device, "--repeats", str(args.repeats), "--threads", str(args.threads)]  # fmt: skip
+    if args.no_flops:
+        cmd.append("--no-flops")
+    out = subprocess.run(cmd, env=env, check=True, capture_output=True, text=True).stdout
+    return json.loads(out.strip().splitlines()[-1])
 
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--methods", default=",".join(METHODS))
-    parser.add_argument("--hidden", default="256,64", help="widths d to measure (paper 256, quick 64)")
+    parser.add_argument("--methods", default=None, help="comma-separated (default: every registered method)")
+    parser.add_argument("--hidden", default="64,256", help="widths d to measure (quick 64, paper 256)")
+    parser.add_argument("--fills", default=",".join(FILLS), help=f"replay fills among {', '.join(FILLS)}")
+    parser.add_argument("--baseline", default=BASELINE, help="git revision to time as 'before', or 'none'")
     parser.add_argument("--device", default="cpu")
-    parser.add_argument("--repeats", type=int, default=5)
+    parser.add_argument("--repeats", type=int, default=7)
+    parser.add_argument("--threads", type=int, default=0, help="torch threads (0: torch's default)")
+    parser.add_argument("--no-flops", action="store_true", help="skip the FLOP count")
+    parser.add_argument("--worker", action="store_true", help=argparse.SUPPRESS)
     args = parser.parse_args()
+    if args.threads:
+        torch.set_num_threads(args.threads)
+    from ehcama.algos import METHODS
+    from ehcama.envs import resolve_device
+
     device = resolve_device(args.device)
-    peak = matmul_rate(device)
-    print(f"device {device}, torch {torch.__version__}, threads {torch.get_num_threads()}; "
-          f"reference float32 matmul (2048^3): {peak / 1e9:.1f} GFLOP/s")  # fmt: skip
-    print(f"{'method':<10} {'d':>4} {'collect ms':>11} {'update ms':>10} {'updates/s':>10} "
-          f"{'upd/slot':>9} {'slots/s':>8} {'GFLOP/upd':>10} {'GFLOP/s':>8} {'of matmul':>10}")  # fmt: skip
-    for method in args.methods.split(","):
-        for hidden in (int(h) for h in args.hidden.split(",")):
-            r = measure(method, hidden, device, args.repeats)
-            print(f"{method:<10} {hidden:>4} {r['collect_ms']:>11.1f} {r['update_ms']:>10.1f} {r['updates_per_s']:>10.2f} "
-                  f"{r['ratio']:>9.4f} {r['slots_per_s_paper_ratio']:>8.0f} {r['gflop_per_update']:>10.2f} {r['gflops']:>8.1f} "
-                  f"{r['gflops'] * 1e9 / peak:>9.0%}")  # fmt: skip
+    methods = args.methods.split(",") if args.methods else list(METHODS)
+    widths = [int(h) for h in args.hidden.split(",")]
+    fills = args.fills.split(",")
+    if args.worker:
+        print(json.dumps(measure(methods[0], widths[0], fills[0], device, args.repeats, not args.no_flops)))
+        return
+    print(f"device {device}, torch {torch.__version__}, threads {torch.get_num_threads()}, "
+          f"baseline {args.baseline}; medians of {args.repeats} repeats; edges: UAVs / PoIs observed per UAV and timeslot")  # fmt: skip
+    print(f"{'method':<10} {'d':>4} {'fill':<10} {'edges':>11} {'code':<9} {'collect ms':>10} {'update ms':>10} "
+          f"{'matmul ms':>10} {'upd/matmul':>10} {'slots/s':>8} {'GFLOP/upd':>10}")  # fmt: skip
+    with tempfile.TemporaryDirectory() as tmp:
+        versions: list[tuple[str, Path | None]] = [("current", None)]
+        if args.baseline != "none":
+            versions = [(args.baseline, _extract(args.baseline, Path(tmp))), ("current", ROOT / "src")]
+        for method in methods:
+            for hidden in widths:
+                for fill in fills:
+                    for name, src in versions:
+                        r = measure(method, hidden, fill, device, args.repeats, not args.no_flops) if src is None \
+                            else _worker(src, args, method, hidden, fill)  # fmt: skip
+                        edges = "-" if r["edges_uav"] != r["edges_uav"] else f"{r['edges_uav']:.1f} / {r['edges_poi']:.1f}"
+                        print(f"{method:<10} {hidden:>4} {fill:<10} {edges:>11} {name:<9} {r['collect_ms']:>10.1f} "
+                              f"{r['update_ms']:>10.1f} {r['matmul_ms']:>10.1f} {r['update_over_matmul']:>10.2f} "
+                              f"{r['slots_per_s']:>8.0f} {r['gflop_per_update']:>10.2f}", flush=True)  # fmt: skip
 
 
 if __name__ == "__main__":
