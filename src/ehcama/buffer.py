@@ -373,15 +373,21 @@ class GraphReplayBuffer:
             raise RuntimeError("GraphReplayBuffer.sample: no timeslot stored yet")
         gen_device = generator.device if generator is not None else self.device
         index = torch.randint(total, (batch_size,), generator=generator, device=gen_device)
-        return self.get(index.to(self.device))
+        # drawn in range: no bounds check (its reads from the device would wait on CUDA)
+        return self._gather(index.to(self.device))
 
     def get(self, index: Tensor) -> ReplayBatch:
         """The timeslots at flat indices ``index`` in ``[0, len(self))`` (ordered by slot, then step)."""
         index = torch.as_tensor(index, dtype=torch.long, device=self.device).reshape(-1)
+        end = len(self)
+        if index.numel() and (int(index.min()) < 0 or int(index.max()) >= end):
+            raise IndexError(f"GraphReplayBuffer.get: indices must lie in [0, {end})")
+        return self._gather(index)
+
+    def _gather(self, index: Tensor) -> ReplayBatch:
+        """:meth:`get` of indices known to be in range."""
         counts = (self._rows - 1).clamp(min=0)
         ends = counts.cumsum(0)
-        if index.numel() and (int(index.min()) < 0 or int(index.max()) >= int(ends[-1])):
-            raise IndexError(f"GraphReplayBuffer.get: indices must lie in [0, {int(ends[-1])})")
         slot = torch.searchsorted(ends, index, right=True)
         step = index - (ends[slot] - counts[slot])
         row = slot * (self.horizon + 1) + step

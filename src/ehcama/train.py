@@ -136,7 +136,8 @@ class Trainer:
         self.timeslots = 0
         self.updates = 0
         self.update_debt = 0.0
-        self.last_stats: dict[str, float] = {}
+        # the latest update's losses and statistics, kept on the device until logged (last_stats)
+        self._stats: dict[str, torch.Tensor | float] = {}
         self._last_eval = -1
         self._next_eval = float(cfg.eval_every or math.inf)
         self._next_ckpt = float(cfg.checkpoint_every or math.inf)
@@ -152,18 +153,33 @@ class Trainer:
                 raise RuntimeError(f"{self.cfg.method} learns on-policy: update() needs its rollout")
             batch = self.buffer.sample(self.cfg.batch_size, generator=self.sample_gen)
         losses, stats = self.learner.losses(batch, generator=self.act_gen)
-        for name, loss in losses.items():
-            if not torch.isfinite(loss):
-                raise NonFiniteError(f"loss {name!r} became {loss.item()} at update {self.updates}")
+        values = torch.stack(list(losses.values()))
+        if not bool(torch.isfinite(values).all()):  # the update's one device-to-host read
+            name, loss = next((k, v) for k, v in losses.items() if not torch.isfinite(v))
+            raise NonFiniteError(f"loss {name!r} became {loss.item()} at update {self.updates}")
         for opt in self.optimizers.values():
             opt.zero_grad(set_to_none=True)
-        torch.stack(list(losses.values())).sum().backward()
+        values.sum().backward()
         self.clip_gradients()
         for opt in self.optimizers.values():
             opt.step()
         self.learner.update_targets()
         self.updates += 1
-        self.last_stats = {**{f"loss_{k}": v.item() for k, v in losses.items()}, **stats}
+        self._stats = {**{f"loss_{k}": v.detach() for k, v in losses.items()}, **stats}
+
+    @property
+    def last_stats(self) -> dict[str, float]:
+        """The latest update's losses (``loss_NAME``) and the learner's statistics, as floats.
+
+        They stay on the device after each update and are read here, in one transfer, when
+        they are logged (at episode ends), not once per loss and update: on CUDA each read
+        waits for the device.
+        """
+        pending = {k: v for k, v in self._stats.items() if isinstance(v, torch.Tensor)}
+        if pending:
+            read = torch.stack([v.detach().float().reshape(()) for v in pending.values()]).tolist()
+            self._stats.update(zip(pending, read, strict=True))
+        return {k: float(v) for k, v in self._stats.items()}
 
     def clip_gradients(self) -> None:
         """Clip each of the learner's clip units (:meth:`Learner.clip_units`: every twin critic
@@ -266,7 +282,7 @@ class Trainer:
             self.episodes, self.timeslots, self.updates = int(c["episodes"]), int(c["timeslots"]), int(c["updates"])
             self.update_debt, self._last_eval = float(c["update_debt"]), int(c["last_eval"])
             self._next_eval, self._next_ckpt, self._wall_offset = float(c["next_eval"]), float(c["next_checkpoint"]), float(c["wall"])
-            self.last_stats = {k: float(v) for k, v in payload["last_stats"].items()}
+            self._stats = {k: float(v) for k, v in payload["last_stats"].items()}
             self.act_gen.set_state(payload["rng"]["act"].cpu())
             self.sample_gen.set_state(payload["rng"]["sample"].cpu())
             torch.set_rng_state(payload["rng"]["torch"].cpu())
@@ -388,10 +404,11 @@ class Trainer:
                 finished = int(done.sum())
                 self.episodes += finished
                 ep = {k: v[done].mean().item() for k, v in info["episode"].items()}
+                stats = self.last_stats
                 row = {"episode": self.episodes, "timeslot": self.timeslots, "updates": self.updates,
-                       "wall": round(self._wall(), 2), **ep, **self.last_stats}  # fmt: skip
+                       "wall": round(self._wall(), 2), **ep, **stats}  # fmt: skip
                 train_csv.write(row)
-                for k, v in {**ep, **self.last_stats}.items():
+                for k, v in {**ep, **stats}.items():
                     writer.add_scalar(f"train/{k}", v, self.episodes)
                 bar.update(finished)
                 bar.set_postfix(cfe=f"{ep['cfe']:.3f}", ret=f"{ep['return']:.1f}", refresh=False)

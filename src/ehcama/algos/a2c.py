@@ -157,18 +157,15 @@ class AdvantageActorCritic(Learner):
         adv, ret = gae(batch.reward, value.detach(), next_value, batch.done, self.cfg.gamma, self.cfg.gae_lambda)
         return value, adv, ret
 
-    def losses(self, batch: RolloutBatch, generator: torch.Generator | None = None) -> tuple[dict[str, Tensor], dict[str, float]]:  # type: ignore[override]
+    def losses(self, batch: RolloutBatch, generator: torch.Generator | None = None) -> tuple[dict[str, Tensor], dict[str, Tensor]]:  # type: ignore[override]
         """Policy and value losses of one rollout (``generator`` is unused: nothing is sampled)."""
         value, adv, ret = self.advantages(batch)
         logp = self.actor.log_prob(batch.obs, batch.hidden["actor"], pre_tanh=batch.pre_tanh)[0].view_as(adv)
         norm = (adv - adv.mean()) / (adv.std() + 1e-8) if adv.numel() > 1 else adv - adv.mean()
         actor_loss = -(logp * norm).mean()
         critic_loss = (value - ret).square().mean()
-        stats = {
-            "q": value.detach().mean().item(),  # the critic's estimate (a state value here)
-            "target": ret.mean().item(),
-            "entropy": -logp.detach().mean().item(),
-        }
+        # the critic's estimate (a state value here), its target and the policy's entropy
+        stats = {"q": value.detach().mean(), "target": ret.mean(), "entropy": -logp.detach().mean()}
         return {"critic": critic_loss, "actor": actor_loss}, stats
 
     def update_targets(self) -> None:

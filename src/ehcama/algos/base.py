@@ -203,8 +203,9 @@ class Learner(nn.Module):
         units["critic"] = [list(critic.parameters()) for critic in self.critics]
         return units
 
-    def losses(self, batch: ReplayBatch, generator: torch.Generator | None) -> tuple[dict[str, Tensor], dict[str, float]]:
-        """Named losses of one minibatch, and scalar statistics to log."""
+    def losses(self, batch: ReplayBatch, generator: torch.Generator | None) -> tuple[dict[str, Tensor], dict[str, Tensor]]:
+        """Named losses of one minibatch, and scalar statistics to log (0-d tensors, left on
+        the device: the trainer reads them only when it logs them)."""
         raise NotImplementedError
 
     def update_targets(self) -> None:

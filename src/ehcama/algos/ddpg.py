@@ -48,10 +48,10 @@ class DeterministicLearner(Learner):
             next_action = self.next_actor.act(batch.next_obs, nh["actor"])[0]
             return batch.reward + self.cfg.gamma * self.target_q(batch.next_obs, next_action, nh)
 
-    def losses(self, batch: ReplayBatch, generator: torch.Generator | None) -> tuple[dict[str, Tensor], dict[str, float]]:
+    def losses(self, batch: ReplayBatch, generator: torch.Generator | None) -> tuple[dict[str, Tensor], dict[str, Tensor]]:
         y = self.critic_target(batch)
         critic_loss, qs, features = self.critic_loss(batch, y)
         action = self.actor.act(batch.obs, batch.hidden["actor"])[0]
         actor_loss = -self.policy_q(batch, action, features).mean()
-        stats = {"q": qs[0].detach().mean().item(), "target": y.mean().item()}
+        stats = {"q": qs[0].detach().mean(), "target": y.mean()}
         return {"critic": critic_loss, "actor": actor_loss}, stats

@@ -62,7 +62,7 @@ class MaxEntropyLearner(Learner):
             v_next = self.target_q(batch.next_obs, next_action, nh) - self.alpha * next_logp
             return batch.reward + self.cfg.gamma * v_next
 
-    def losses(self, batch: ReplayBatch, generator: torch.Generator | None) -> tuple[dict[str, Tensor], dict[str, float]]:
+    def losses(self, batch: ReplayBatch, generator: torch.Generator | None) -> tuple[dict[str, Tensor], dict[str, Tensor]]:
         y = self.critic_target(batch, generator)
         critic_loss, qs, features = self.critic_loss(batch, y)
         action, logp, _ = self.actor.act(batch.obs, batch.hidden["actor"], generator=generator)
@@ -71,10 +71,5 @@ class MaxEntropyLearner(Learner):
         losses = {"critic": critic_loss, "actor": actor_loss}
         if self.adaptive:
             losses["alpha"] = -(self.log_alpha * (logp.detach() + self.target_entropy)).mean()
-        stats = {
-            "q": qs[0].detach().mean().item(),
-            "target": y.mean().item(),
-            "entropy": -logp.detach().mean().item(),
-            "alpha": float(self.alpha),
-        }
+        stats = {"q": qs[0].detach().mean(), "target": y.mean(), "entropy": -logp.detach().mean(), "alpha": self.alpha}
         return losses, stats
