@@ -60,14 +60,14 @@ class RolloutBatch:
 
 def _cat_obs(items: list[ReconObs]) -> ReconObs:
     def cat(name: str) -> Tensor | None:
-        parts = [getattr(o, name) for o in items]
+        parts = [o.tensors().get(name) for o in items]  # a pending on-demand flat stays pending
         return None if parts[0] is None else torch.cat(parts)
 
     return ReconObs(**{name: cat(name) for name in _OBS_FIELDS})  # type: ignore[arg-type]
 
 
 def _obs_state(obs: ReconObs) -> dict[str, Tensor]:
-    return {name: getattr(obs, name) for name in _OBS_FIELDS if getattr(obs, name) is not None}
+    return obs.tensors()
 
 
 class Rollout:

@@ -20,12 +20,11 @@ from ehcama.envs.config import ReconConfig
 from ehcama.envs.obs import ReconObs
 from ehcama.envs.recon import ReconEnv
 from ehcama.envs.render import FrameState, render_state
+from ehcama.envs.spaces import action_space as uav_action_space
+from ehcama.envs.spaces import agent_observation_space, uav_bounds
 
 AgentObsMode = Literal["flat", "graph"]
 _AGENT_OBS_MODES = ("flat", "graph")
-# Speeds are scaled to v_max in float32, so a velocity component / v_max can exceed 1 by an
-# ulp or two; the bounds allow for that rather than silently clipping the observation.
-_SLACK = 1e-5
 _TRAIL = 8
 
 
@@ -84,7 +83,7 @@ class ReconParallelEnv(ParallelEnv):
         self.possible_agents: list[str] = [f"uav_{i}" for i in range(n_uav)]
         self.agents: list[str] = []
         self._index = {agent: i for i, agent in enumerate(self.possible_agents)}
-        self._action_spaces = {a: spaces.Box(-1.0, 1.0, (2,), np.float32) for a in self.possible_agents}
+        self._action_spaces = {a: uav_action_space() for a in self.possible_agents}
         self._observation_spaces = {a: self._make_observation_space() for a in self.possible_agents}
         self.state_space = spaces.Box(
             np.concatenate([np.tile(self._uav_bounds()[0], n_uav), np.zeros(2 * self.config.num_pois, np.float32)]),
@@ -98,37 +97,10 @@ class ReconParallelEnv(ParallelEnv):
     # ------------------------------------------------------------------ spaces
     def _uav_bounds(self) -> tuple[np.ndarray, np.ndarray]:
         """Bounds of a UAV's local state (pos / area, vel / v_max)."""
-        c = self.config
-        if c.boundary == "clip":
-            lo_pos, hi_pos = 0.0, 1.0
-        else:  # a UAV starts inside and moves at most v_max per timeslot
-            reach = c.v_max * c.horizon / c.area
-            lo_pos, hi_pos = -reach, 1.0 + reach
-        low = np.array([lo_pos, lo_pos, -1.0, -1.0], np.float32) - _SLACK
-        high = np.array([hi_pos, hi_pos, 1.0, 1.0], np.float32) + _SLACK
-        return low, high
+        return uav_bounds(self.config)
 
     def _make_observation_space(self) -> spaces.Space[Any]:
-        c = self.config
-        low, high = self._uav_bounds()
-        if self.obs_mode == "flat":
-            # Own state, then present flags, relative positions / obs_range and velocities /
-            # v_max of the padded neighbour slots: all of those lie in [-1, 1].
-            flat_low = np.full(c.flat_dim, -1.0 - _SLACK, np.float32)
-            flat_high = np.full(c.flat_dim, 1.0 + _SLACK, np.float32)
-            flat_low[:4], flat_high[:4] = low, high
-            return spaces.Box(flat_low, flat_high, dtype=np.float32)
-        n_uav, n_poi = c.num_uavs, c.num_pois
-        return spaces.Dict(
-            {
-                "own": spaces.Box(low, high, dtype=np.float32),
-                "uav": spaces.Box(np.tile(low, (n_uav, 1)), np.tile(high, (n_uav, 1)), dtype=np.float32),
-                "poi": spaces.Box(0.0, 1.0, (n_poi, 2), np.float32),
-                "obs_uav": spaces.MultiBinary(n_uav),
-                "obs_poi": spaces.MultiBinary(n_poi),
-                "comm": spaces.MultiBinary(n_uav),
-            }
-        )
+        return agent_observation_space(self.config, self.obs_mode)
 
     def observation_space(self, agent: str) -> spaces.Space[Any]:
         return self._observation_spaces[agent]

@@ -13,6 +13,7 @@ from typing import Literal, Protocol
 import torch
 from torch import Tensor
 
+from ehcama.envs import seeding
 from ehcama.envs.obs import ReconObs
 from ehcama.envs.recon import ReconEnv, pairwise_sq_dist
 
@@ -31,25 +32,26 @@ class Controller(Protocol):
 
 
 class RandomPolicy:
-    """Uniform actions in [-1, 1]^2, from its own seeded generator."""
+    """Uniform actions in [-1, 1]^2.
+
+    The actions of timeslot t in episode k are a function of ``(seed, k, t)`` alone (counter-based,
+    :mod:`ehcama.envs.seeding`), so that like the episodes themselves they do not depend on how
+    many envs run side by side: the random policy scores the same at any batch width.
+
+    Args:
+        seed: the policy's seed (None: a random one, drawn once).
+    """
 
     def __init__(self, seed: int | None = None) -> None:
-        self.seed = seed
-        self.generator: torch.Generator | None = None
+        self.seed = seeding.fresh_seed() if seed is None else seed
 
     def reset(self, env: ReconEnv) -> None:
-        if self.generator is None or self.generator.device != env.device:
-            self.generator = torch.Generator(device=env.device)
-            if self.seed is None:
-                self.generator.seed()
-            else:
-                self.generator.manual_seed(self.seed)
+        return None
 
     def act(self, obs: ReconObs, env: ReconEnv) -> Tensor:
-        if self.generator is None:
-            self.reset(env)
         shape = (env.num_envs, env.config.num_uavs, 2)
-        return torch.rand(shape, generator=self.generator, device=env.device) * 2 - 1
+        u = seeding.uniform(self.seed, env.episode_index, seeding.STREAM_POLICY + env.t, shape[1] * 2)
+        return u.view(shape) * 2 - 1
 
 
 class HoverPolicy:

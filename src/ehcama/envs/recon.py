@@ -9,13 +9,15 @@ the component diameter).
 from __future__ import annotations
 
 import math
-from typing import Any, Literal
+from functools import partial
+from typing import Any, Literal, NamedTuple
 
 import torch
 from torch import Tensor
 
 from ehcama.envs.config import ReconConfig
 from ehcama.envs.metrics import episode_metrics
+from ehcama.envs import seeding, spaces
 from ehcama.envs.obs import ReconObs
 
 ObsMode = Literal["graph", "flat", "both"]
@@ -153,6 +155,34 @@ def _reachable(link: Tensor) -> Tensor:
 _CLOSURE_MAX_N = 48  # sharing groups by the closure up to this team size, by the labelling above
 
 
+class StepResult(NamedTuple):
+    """What :meth:`ReconEnv.step` returns: unpacks as ``obs, reward, done, info``.
+
+    Attributes:
+        obs: the observation after the step (for envs whose episode just ended, the first one
+            of their next episode: see ``info["final_obs"]``).
+        reward: ``(B, N)`` float.
+        done: ``(B,)`` bool, ``terminated | truncated``: the episode ended with this step.
+        info: see :class:`ReconEnv`.
+    """
+
+    obs: ReconObs
+    reward: Tensor
+    done: Tensor
+    info: dict[str, Any]
+
+    @property
+    def terminated(self) -> Tensor:
+        """``(B,)`` bool, always False: no state of the task ends an episode early."""
+        return self.info["terminated"]
+
+    @property
+    def truncated(self) -> Tensor:
+        """``(B,)`` bool, True at the horizon: the time limit cuts the episode, so a learner
+        bootstraps through it (from ``info["final_obs"]``)."""
+        return self.info["truncated"]
+
+
 class ReconEnv:
     """Batched UAV cooperative reconnaissance (the paper's Section 5.1, SPEC section 1).
 
@@ -160,20 +190,44 @@ class ReconEnv:
         config: the scenario; ``ReconConfig()`` (the paper's) when None.
         num_envs: B, environments stepped together.
         device: "cpu", "cuda", "cuda:K" or "auto".
-        seed: seed of the environment's own random generator (positions of UAVs and PoIs).
+        seed: the episodes' seed (a non-negative integer below 2**63; None: a random one). The
+            initial state of episode k (UAV starts, PoIs) is a function of ``(seed, k)`` alone
+            (:mod:`ehcama.envs.seeding`): at any ``num_envs``, episode k of a seed is the same
+            episode. ``reset()`` numbers the episodes it starts 0, 1, ... in env order (or from
+            ``episode=``); every later start, reset or auto-reset, takes the next numbers, so
+            ``ReconEnv(num_envs=64, seed=s)`` runs episodes 0-63, then 64-127 at the horizon.
         obs_mode: "graph" (graph form only), "flat" (adds the flat vector) or "both"; the graph
             fields are always present since the flat vector is derived from the same distances.
+            With "graph", ``obs.flat`` is computed on demand (on first access).
         compile: run the step's arithmetic through ``torch.compile`` (same results up to float
             rounding; a one-off compile of seconds, then a faster step). ``eager_redos`` counts
             the compiled steps redone eagerly because their component labels had not settled in
             the compiled step's fixed rounds.
 
-    Observations are :class:`ReconObs`. ``step`` returns ``(obs, reward, done, info)``; when
-    ``done`` (at the horizon, for every env in lockstep unless reset by index), ``info["episode"]``
-    holds the episode metrics and ``info["final_obs"]`` the observation at the last timeslot
-    of the finished episode, and the environment has already reset itself: the returned ``obs``
-    is the first observation of the next episode for those envs. The horizon truncates: for
-    bootstrapping, use ``final_obs``.
+    Observations are :class:`ReconObs`. ``step`` returns a :class:`StepResult`, which unpacks as
+    ``(obs, reward, done, info)`` and also has ``.terminated`` (always False) and ``.truncated``
+    (True at the horizon); ``done = terminated | truncated``. ``info`` holds, every step,
+    ``energy (B,N)``, ``penalty (B,N)``, ``cover (B,N,n)``, ``terminated (B,)``,
+    ``truncated (B,)`` and ``episode_index (B,)`` (the episode each env played this step). In a
+    step where at least one episode ended (at the horizon, every env in lockstep unless reset by
+    mask), ``info`` also holds, for the whole batch so that shapes stay fixed (no host sync, no
+    ragged tensors):
+
+    - ``done_mask (B,)``: which envs just ended (the same tensor as ``done``);
+    - ``episode``: ``coverage``, ``fairness``, ``energy``, ``cfe`` and ``return``, each
+      ``(B,)``; only the rows where ``done_mask`` is True are finished
+      episodes (the others are the running sums of unfinished ones: select with the mask);
+    - ``final_obs``: the observation at the last timeslot of the finished episodes (the other
+      rows equal the returned ``obs``).
+
+    Envs that ended have already reset themselves: the returned ``obs`` is the first observation
+    of their next episode. The horizon truncates: for bootstrapping, use ``final_obs``.
+
+    Spaces (Gymnasium, :mod:`ehcama.envs.spaces`): ``single_action_space`` ``Box(-1, 1, (2,))``
+    and ``single_observation_space`` per UAV (the PettingZoo view's: the flat ``Box`` with
+    ``obs_mode="flat"``, the graph ``Dict`` with "graph", the graph ``Dict`` plus ``flat`` with
+    "both"); ``action_space`` ``(B, N, 2)`` and ``observation_space`` a ``Dict`` of the
+    :class:`ReconObs` fields with their batch shapes.
     """
 
     def __init__(
@@ -201,10 +255,16 @@ class ReconEnv:
         # CUDA) and compiles once per (num_envs, N, obs_mode) on the first step.
         self._transition = torch.compile(self._transition_eager, dynamic=False, options=self._compile_options()) if compile else self._transition_eager
         self.obs_mode: ObsMode = obs_mode
-        self.generator = torch.Generator(device=self.device)
-        self._seed(seed)
         c = self.config
         B, N, n = num_envs, c.num_uavs, c.num_pois
+        self.seed = 0
+        self.next_episode = torch.zeros((), dtype=torch.long, device=self.device)  # index of the next episode to start
+        self.episode_index = torch.zeros(B, dtype=torch.long, device=self.device)  # the episode each env runs
+        self._seed(seed)
+        self.single_action_space = spaces.action_space()
+        self.action_space = spaces.action_space((B, N))
+        self.single_observation_space = spaces.agent_observation_space(c, obs_mode)
+        self.observation_space = spaces.batch_observation_space(c, B, obs_mode)
         f = dict(device=self.device, dtype=torch.float32)
         self.uav_pos = torch.zeros(B, N, 2, **f)
         self.uav_vel = torch.zeros(B, N, 2, **f)
@@ -236,37 +296,43 @@ class ReconEnv:
 
     # ------------------------------------------------------------------ seeding and resets
     def _seed(self, seed: int | None) -> None:
+        """Set the episodes' seed and number the next episode 0."""
         if seed is None:
-            self.generator.seed()
-        else:
-            if isinstance(seed, bool) or not isinstance(seed, int) or seed < 0:
-                raise ValueError(f"seed must be a non-negative integer or None, got {seed!r}")
-            self.generator.manual_seed(seed)
+            seed = seeding.fresh_seed()
+        elif isinstance(seed, bool) or not isinstance(seed, int) or not 0 <= seed <= seeding.MAX_SEED:
+            raise ValueError(f"seed must be an integer in [0, 2**63 - 1] or None, got {seed!r}")
+        self.seed = seed
+        self.next_episode = torch.zeros((), dtype=torch.long, device=self.device)
 
-    def _rand(self, *shape: int) -> Tensor:
-        return torch.rand(*shape, generator=self.generator, device=self.device)
-
-    def _sample_pois(self, count: int) -> Tensor:
+    def _sample_pois(self, episode: Tensor) -> Tensor:
+        """PoI positions ``(M, n, 2)`` of episodes ``episode (M,)`` (independent of N)."""
         c = self.config
+        M, n = episode.shape[0], c.num_pois
         if c.poi_layout == "uniform":
-            return self._rand(count, c.num_pois, 2) * c.area
-        centres = self._rand(count, c.poi_clusters, 1, 2) * c.area
-        which = torch.randint(
-            c.poi_clusters, (count, c.num_pois), generator=self.generator, device=self.device
-        )
-        centre = torch.gather(centres.squeeze(2), 1, which.unsqueeze(-1).expand(count, c.num_pois, 2))
-        noise = torch.randn(count, c.num_pois, 2, generator=self.generator, device=self.device)
+            return seeding.uniform(self.seed, episode, seeding.STREAM_POI_POS, n * 2).view(M, n, 2) * c.area
+        k = c.poi_clusters
+        centres = seeding.uniform(self.seed, episode, seeding.STREAM_POI_CENTRES, k * 2).view(M, k, 2) * c.area
+        which = (seeding.uniform(self.seed, episode, seeding.STREAM_POI_CLUSTER, n) * k).long().clamp_(max=k - 1)
+        centre = torch.gather(centres, 1, which.unsqueeze(-1).expand(M, n, 2))
+        noise = seeding.normal(self.seed, episode, seeding.STREAM_POI_NOISE, n * 2).view(M, n, 2)
         return (centre + noise * c.poi_cluster_std * c.area).clamp(0.0, c.area)
 
-    def _reset_where(self, mask: Tensor) -> None:
-        """Fresh random episodes for the envs where ``mask (B,)`` is True (no loop)."""
+    def _reset_where(self, mask: Tensor, first: int | None = None) -> None:
+        """Start episodes in the envs where ``mask (B,)`` is True (no loop): the next episode
+        numbers (from ``first`` when given) in env order, each drawn from ``(seed, index)``."""
         c = self.config
         B, N = self.num_envs, c.num_uavs
+        count = mask.long()
+        start = self.next_episode if first is None else torch.full_like(self.next_episode, first)
+        index = torch.where(mask, start + torch.cumsum(count, 0) - 1, self.episode_index)
+        self.episode_index = index
+        self.next_episode = start + count.sum()
         m2 = mask.view(B, 1, 1)
-        # Random draws for every env keep the generator's stream independent of which envs reset.
-        self.uav_pos = torch.where(m2, self._rand(B, N, 2) * c.area, self.uav_pos)
+        # Draws for every env (the others' are discarded): a fixed shape, no indexing by the mask.
+        uav_pos = seeding.uniform(self.seed, index, seeding.STREAM_UAV_POS, N * 2).view(B, N, 2) * c.area
+        self.uav_pos = torch.where(m2, uav_pos, self.uav_pos)
         self.uav_vel = torch.where(m2, torch.zeros_like(self.uav_vel), self.uav_vel)
-        self.poi_pos = torch.where(m2, self._sample_pois(B), self.poi_pos)
+        self.poi_pos = torch.where(m2, self._sample_pois(index), self.poi_pos)
         self._clear_stats(mask)
 
     def _clear_stats(self, mask: Tensor) -> None:
@@ -283,19 +349,24 @@ class ReconEnv:
         seed: int | None = None,
         state: dict[str, Any] | None = None,
         mask: Tensor | None = None,
+        episode: int | None = None,
     ) -> ReconObs:
         """Start new episodes and return their first observation.
 
         Args:
-            seed: reseed the environment's generator first.
+            seed: set the episodes' seed first (and number the next episode 0).
             state: an exact situation to start from, in area units: ``uav_pos (B,N,2)``,
                 optionally ``uav_vel (B,N,2)`` (zero when absent) and ``poi_pos (B,n,2)``
                 (random when absent). Tensors without the batch dimension, ``(N,2)`` or
                 ``(n,2)``, are used for every env.
             mask: ``(B,)`` bool, reset only these envs (the others keep their episode).
+            episode: the index of the first episode to start (the reset envs run ``episode``,
+                ``episode + 1``, ... in env order); default: the next ones of the seed.
         """
         if seed is not None:
             self._seed(seed)
+        if episode is not None and (isinstance(episode, bool) or not isinstance(episode, int) or episode < 0):
+            raise ValueError(f"episode must be a non-negative integer or None, got {episode!r}")
         B = self.num_envs
         if mask is None:
             mask_t = torch.ones(B, dtype=torch.bool, device=self.device)
@@ -303,7 +374,7 @@ class ReconEnv:
             mask_t = torch.as_tensor(mask, device=self.device)
             if mask_t.shape != (B,) or mask_t.dtype != torch.bool:
                 raise ValueError(f"reset mask must be a bool tensor of shape ({B},), got {tuple(mask_t.shape)} {mask_t.dtype}")
-        self._reset_where(mask_t)
+        self._reset_where(mask_t, episode)
         if state is not None:
             self._apply_state(state, mask_t)
         self._obs = self._observe_now()
@@ -351,15 +422,15 @@ class ReconEnv:
             actions = torch.where(torch.isfinite(actions), actions.clamp(-1.0, 1.0), actions)
         return actions.to(torch.float32)
 
-    def step(self, actions: Tensor) -> tuple[ReconObs, Tensor, Tensor, dict[str, Any]]:
+    def step(self, actions: Tensor) -> StepResult:
         """Advance every environment by one timeslot.
 
         Args:
             actions: ``(B, N, 2)`` in [-1, 1] (finite values outside are clipped).
 
         Returns:
-            obs, reward ``(B, N)``, done ``(B,)`` and info (see the class docstring; also
-            ``info["energy"] (B,N)``, ``info["penalty"] (B,N)`` and ``info["cover"] (B,N,n)``).
+            ``(obs, reward (B, N), done (B,), info)`` with ``.terminated`` and ``.truncated``
+            (see the class docstring for ``info``).
         """
         if self._obs is None:
             raise RuntimeError("call reset() before step()")
@@ -378,8 +449,10 @@ class ReconEnv:
         pos, vel, energy, penalty, (uav, obs_uav, obs_poi, comm, flat), cover, reward, t, done, sums, _ = out
         self.uav_pos, self.uav_vel, self.t = pos, vel, t
         self.poi_cover_time, self.coverage_sum, self.energy_sum, self.return_sum = sums
-        obs = ReconObs(uav, args[3][1], _as_bool(obs_uav), _as_bool(obs_poi), _as_bool(comm), flat)
-        info: dict[str, Any] = {"energy": energy, "penalty": _as_bool(penalty), "cover": _as_bool(cover)}
+        obs = self._with_flat(ReconObs(uav, args[3][1], _as_bool(obs_uav), _as_bool(obs_poi), _as_bool(comm), flat), pos, vel)
+        info: dict[str, Any] = {"energy": energy, "penalty": _as_bool(penalty), "cover": _as_bool(cover),
+                                "terminated": torch.zeros_like(done), "truncated": done,
+                                "episode_index": self.episode_index}  # fmt: skip
         self._t_max += 1
         if self._t_max >= c.horizon:  # max(t) is tracked on the host: no device read to test it
             info["episode"] = episode_metrics(
@@ -395,14 +468,29 @@ class ReconEnv:
             fresh = self._observe_now()
             obs = fresh.where(done, obs)
         self._obs = obs
-        return obs, reward, done, info
+        return StepResult(obs, reward, done, info)
 
     # ------------------------------------------------------------------ graphs and reward
     def _observe_now(self) -> ReconObs:
         """The observation of the current state (resets and restores)."""
         pois = self._pois()
         uav, obs_uav, obs_poi, comm, flat = self._observe(self.uav_pos, self.uav_vel, pois)[0]
-        return ReconObs(uav, pois[1], obs_uav, obs_poi, comm, flat)
+        return self._with_flat(ReconObs(uav, pois[1], obs_uav, obs_poi, comm, flat), self.uav_pos, self.uav_vel)
+
+    def _with_flat(self, obs: ReconObs, uav_pos: Tensor, uav_vel: Tensor) -> ReconObs:
+        """In graph mode, attach the on-demand computation of ``obs.flat`` at these positions."""
+        if self.obs_mode != "graph":
+            return obs
+        return obs.with_flat_source(partial(self._flat_on_demand, uav_pos, uav_vel, self._pois(), obs.obs_uav, obs.obs_poi))
+
+    def _flat_on_demand(self, uav_pos: Tensor, uav_vel: Tensor, pois: tuple[Tensor, Tensor, Tensor, Tensor],
+                        obs_uav: Tensor, obs_poi: Tensor) -> Tensor:  # fmt: skip
+        """The flat vector of a graph-mode observation: the step's own function on the same
+        distances and masks, so the same numbers as an eager ``obs_mode="flat"`` env."""
+        poi_pos, _, poi_x, poi_y = pois
+        d_uu = pairwise_sq_dist(uav_pos, uav_pos)
+        d_up = sq_dist_to(uav_pos, poi_x, poi_y)
+        return self._flat(uav_pos, uav_vel, poi_pos, d_uu, d_up, obs_uav & self._not_eye, obs_poi)
 
     def _kinematics(self, uav_pos: Tensor, uav_vel: Tensor, a: Tensor) -> tuple[Tensor, Tensor, Tensor, Tensor]:
         """New positions and velocities, energy and out-of-area flags of actions ``a``."""
@@ -559,12 +647,14 @@ class ReconEnv:
             raise RuntimeError("call reset() first")
         return self._obs
 
-    _STATE_FIELDS = ("uav_pos", "uav_vel", "poi_pos", "t", "poi_cover_time", "coverage_sum", "energy_sum", "return_sum")
+    _STATE_FIELDS = ("uav_pos", "uav_vel", "poi_pos", "t", "poi_cover_time", "coverage_sum", "energy_sum", "return_sum",
+                     "episode_index", "next_episode")  # fmt: skip
 
     def state_dict(self) -> dict[str, Tensor]:
-        """Everything needed to continue exactly: physical state, episode sums, generator."""
+        """Everything needed to continue exactly: physical state, episode sums, the seed and
+        the episode numbers."""
         out = {name: getattr(self, name).clone() for name in self._STATE_FIELDS}
-        out["generator"] = self.generator.get_state()
+        out["seed"] = torch.tensor(self.seed, dtype=torch.long)
         return out
 
     def load_state_dict(self, state: dict[str, Tensor]) -> None:
@@ -578,10 +668,10 @@ class ReconEnv:
                 got = tuple(value.shape) if isinstance(value, Tensor) else type(value).__name__
                 raise ValueError(f"ReconEnv state {name!r} must have shape {tuple(current.shape)}, got {got}")
             values[name] = value.to(device=self.device, dtype=current.dtype).clone()
-        generator = state.get("generator")
-        if not isinstance(generator, Tensor):
-            raise ValueError("ReconEnv state 'generator' must be the generator state tensor of state_dict()")
-        self.generator.set_state(generator.cpu())
+        seed = state.get("seed")
+        if not isinstance(seed, Tensor) or seed.shape != () or seed.dtype != torch.long or int(seed) < 0:
+            raise ValueError("ReconEnv state 'seed' must be the non-negative int64 scalar tensor of state_dict()")
+        self.seed = int(seed)
         for name, value in values.items():
             setattr(self, name, value)
         self._t_max = int(self.t.max())
