@@ -79,7 +79,13 @@ def _resolve_controller(run_dir: Path | None, policy: str | None, uavs: int | No
         return _controller(policy, seed), _scenario(uavs, pois), f"policy {policy}"
     from ehcama.agent import load_controller
     from ehcama.algos import get_method
+    from ehcama.experiments.peers import load_peer_controller, peer_run_dir
 
+    if peer_run_dir(run_dir) is not None:  # a BenchMARL peer trial (or its run directory)
+        cfg, controller, peer = load_peer_controller(run_dir)
+        if uavs is not None and uavs != cfg.env.num_uavs:
+            _fail(f"{peer} runs only with its trained {cfg.env.num_uavs} UAVs, not --uavs {uavs}")
+        return controller, _scenario(None, pois, base=cfg.env), f"{peer} from {run_dir}"
     cfg, controller = load_controller(run_dir, deterministic=True, seed=seed)
     spec = get_method(cfg.method)
     if uavs is not None and uavs != cfg.env.num_uavs and not spec.sharing:

@@ -20,13 +20,16 @@ import matplotlib
 matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402
 
+from ehcama.experiments.peers import is_peer  # noqa: E402
 from ehcama.experiments.results import group_stats, read_rows  # noqa: E402
+from ehcama.experiments.results import label as method_label  # noqa: E402
 from ehcama.plots import save_figure  # noqa: E402
 
 PANELS: tuple[tuple[str, str], ...] = (("cfe", "CFE"), ("coverage", "coverage C"), ("fairness", "fairness F"), ("energy", "energy E"))
 COLOURS: dict[str, str] = {
     "ehcama": "tab:red", "dhcama": "tab:blue", "ddpg": "tab:green", "sac": "tab:purple", "hama": "tab:orange",
     "maddpg": "tab:brown", "variant-a": "tab:pink", "variant-b": "tab:cyan",
+    "benchmarl-mappo": "tab:olive", "benchmarl-ippo": "tab:gray", "benchmarl-masac": "black",
 }  # fmt: skip
 
 
@@ -47,7 +50,8 @@ def scalability_figure(csv_path: Path, out: Path) -> Path:
     stats = group_stats(rows, ("method", "eval_uavs"))
     for ax, (metric, label) in zip(axes.flat, PANELS, strict=True):
         for method in _methods(rows):
-            _line(ax, [s for s in stats if s["method"] == method], "eval_uavs", metric, method, marker="o", label=method)
+            peer = {"ls": ":", "marker": "s"} if is_peer(method) else {"marker": "o"}  # peers: dotted
+            _line(ax, [s for s in stats if s["method"] == method], "eval_uavs", metric, method, label=method_label(method), **peer)
         ax.set_xlabel("number of UAVs N")
         ax.set_ylabel(label)
         ax.grid(alpha=0.3)

@@ -31,6 +31,7 @@ from typing import Any
 
 from ehcama.algos import METHODS, get_method
 from ehcama.config import PRESETS, TrainConfig, preset
+from ehcama.experiments.peers import PEERS, is_peer
 
 EXPERIMENTS: tuple[str, ...] = ("scalability", "transfer", "ablation")
 
@@ -103,6 +104,11 @@ class TrialSpec:
         return f"{self.method}-n{self.uavs}-s{self.seed}-{digest}"
 
     def train_config(self) -> TrainConfig:
+        """The training config (for a peer method: its scenario, seed and budget)."""
+        if is_peer(self.method):
+            from ehcama.experiments.peers import base_config
+
+            return base_config(self.config)
         return TrainConfig.from_dict(self.config)
 
     def to_dict(self) -> dict[str, Any]:
@@ -182,12 +188,12 @@ def make_plan(
     budget = BUDGETS[preset_name]
     methods = tuple(methods) if methods else DEFAULT_METHODS[experiment]
     for m in methods:
-        if m not in METHODS:
-            raise ValueError(f"unknown method {m!r}; accepted: {', '.join(METHODS)}")
+        if m not in METHODS and not is_peer(m):
+            raise ValueError(f"unknown method {m!r}; accepted: {', '.join(METHODS)} and the peers {', '.join(PEERS)}")
     if len(set(methods)) != len(methods):
         raise ValueError(f"methods lists a method twice: {','.join(methods)}")
     if experiment == "transfer":
-        fixed = [m for m in methods if not get_method(m).sharing]
+        fixed = [m for m in methods if is_peer(m) or not get_method(m).sharing]
         if fixed:
             raise ValueError(f"{', '.join(fixed)} has one network per UAV and cannot run at another team size; "
                              f"transfer accepts parameter-sharing methods: {', '.join(m for m in METHODS if get_method(m).sharing)}")
@@ -201,9 +207,11 @@ def make_plan(
         uavs = (source,)
 
     def spec(method: str, n: int, seed: int, evals: tuple[int, ...]) -> TrialSpec:
-        cfg = train_config(preset_name, method, n, seed, overrides)
+        # a peer trial takes the scenario, seed and budget of a flat-observation method's config
+        cfg = train_config(preset_name, "sac" if is_peer(method) else method, n, seed, overrides)
+        config = {**cfg.to_dict(), "method": method} if is_peer(method) else cfg.to_dict()
         episodes = tuple(budget.large_eval_episodes if e in large and e not in uavs else budget.eval_episodes for e in evals)
-        return TrialSpec(method, n, seed, cfg.to_dict(), evals, episodes)
+        return TrialSpec(method, n, seed, config, evals, episodes)
 
     trials: list[TrialSpec] = []
     native = seeds[: budget.native_seeds] if budget.native_seeds else seeds

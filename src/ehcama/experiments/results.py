@@ -5,20 +5,27 @@
 ``<experiment>.md``    means over seeds with 95% bootstrap intervals, and CFE as a method x N table (scalability, transfer)
 ``ablation_curves.csv``(ablation only) CFE and the other metrics of the periodic evaluations
                        against training episodes, per method and seed
+``marl_eval.json``     every evaluation in marl-eval's format (environment -> task -> algorithm
+                       -> seed -> step), to pool with other BenchMARL / marl-eval studies
+
+Peer methods (``benchmarl-*``, :mod:`.peers`) are rows like any other, marked "(peer)" in the
+Markdown tables.
 """
 
 from __future__ import annotations
 
 import csv
 import io
+import json
 from collections import defaultdict
 from pathlib import Path
 from typing import Any
 
+from ehcama.experiments.peers import is_peer
 from ehcama.experiments.plan import ExperimentPlan
 from ehcama.experiments.runner import trial_dir
 from ehcama.experiments.trial import CURVE_FIELDS, ROW_FIELDS, is_finished, read_result
-from ehcama.io import atomic_write_text
+from ehcama.io import atomic_write_json, atomic_write_text
 from ehcama.stats import bootstrap_ci
 
 TABLE_METRICS: tuple[str, ...] = ("cfe", "coverage", "fairness", "energy", "return")
@@ -75,6 +82,11 @@ def group_stats(rows: list[dict[str, Any]], keys: tuple[str, ...], metrics: tupl
     return out
 
 
+def label(method: str) -> str:
+    """A method's name in tables and legends: peers are marked."""
+    return f"{method} (peer)" if is_peer(method) else method
+
+
 def _cell(stat: tuple[float, float, float]) -> str:
     return f"{stat[0]:.3f} [{stat[1]:.3f}, {stat[2]:.3f}]"
 
@@ -87,7 +99,7 @@ def _cfe_by_n(rows: list[dict[str, Any]], plan: ExperimentPlan, title: str) -> s
              "|---|" + "---:|" * len(ns)]  # fmt: skip
     for method in plan.methods:
         if any(m == method for m, _ in stats):
-            lines.append(f"| {method} | " + " | ".join(_cell(stats[method, n]) if (method, n) in stats else "" for n in ns) + " |")
+            lines.append(f"| {label(method)} | " + " | ".join(_cell(stats[method, n]) if (method, n) in stats else "" for n in ns) + " |")
     return "\n".join(lines) + "\n"
 
 
@@ -96,7 +108,7 @@ def markdown(plan: ExperimentPlan, rows: list[dict[str, Any]], curves: list[dict
 
     head = ("| method | trained N | evaluated N | seeds | " + " | ".join(TABLE_METRICS) + " |\n"
             + "|---|---:|---:|---:|" + "---|" * len(TABLE_METRICS) + "\n")  # fmt: skip
-    lines = [f"| {g['method']} | {int(g['trained_uavs'])} | {int(g['eval_uavs'])} | {g['seeds']} | "
+    lines = [f"| {label(g['method'])} | {int(g['trained_uavs'])} | {int(g['eval_uavs'])} | {g['seeds']} | "
              + " | ".join(_cell(g[m]) for m in TABLE_METRICS) + " |"
              for g in group_stats(rows, ("method", "trained_uavs", "eval_uavs"))]  # fmt: skip
     text = (f"{plan.experiment}, preset {plan.preset}: mean over seeds [95% bootstrap interval over seeds]; "
@@ -120,7 +132,7 @@ def markdown(plan: ExperimentPlan, rows: list[dict[str, Any]], curves: list[dict
             end = [c["cfe"] for c in final if c["method"] == method]
             avg = [sum(v) / len(v) for (m, _), v in curve_cfe.items() if m == method]  # each seed's mean over its curve
             if end:
-                text += f"| {method} | {len(end)} | {_cell(bootstrap_ci(end))} | {_cell(bootstrap_ci(avg))} |\n"
+                text += f"| {label(method)} | {len(end)} | {_cell(bootstrap_ci(end))} | {_cell(bootstrap_ci(avg))} |\n"
     return text
 
 
@@ -134,4 +146,48 @@ def write_results(plan: ExperimentPlan, out: Path) -> dict[str, Any]:
         paths["curves"] = out / "ablation_curves.csv"
         atomic_write_text(paths["curves"], _csv(curves, CURVE_FIELDS))
     atomic_write_text(paths["md"], markdown(plan, rows, curves if plan.experiment == "ablation" else []))
+    paths["marl_eval"] = out / "marl_eval.json"
+    atomic_write_json(paths["marl_eval"], marl_eval(plan, out, rows))
     return {"rows": len(rows), "missing": missing, "paths": paths}
+
+
+def marl_eval(plan: ExperimentPlan, out: Path, rows: list[dict[str, Any]]) -> dict[str, Any]:
+    """The rows in marl-eval's JSON format (as BenchMARL's ``JsonWriter`` writes it)::
+
+        {"ehcama": {"recon_n<N>": {"<method>": {"seed_<s>": {
+            "step_0": {"step_count": <training env steps>, "<metric>": [per-episode values]},
+            "absolute_metrics": {"<metric>": [per-episode values]}}}}}}
+
+    One task per evaluated team size; a policy run at another N than it was trained at is the
+    algorithm ``<method>-from-n<trained N>``. Every policy is evaluated once, at the end of its
+    training, so ``step_0`` and ``absolute_metrics`` hold the same episodes (the per-episode
+    values from ``trials/KEY/evals/nN.json``; the mean alone for evaluations written before
+    they were kept).
+    """
+    from ehcama.experiments.runner import trial_dir
+
+    horizon = {}
+    paths = {}
+    for spec in plan.trials:
+        horizon[spec.key] = int(spec.config["env"]["horizon"])
+        for n in spec.evals:
+            paths[(spec.method, spec.uavs, n, spec.seed)] = (spec.key, trial_dir(out, spec) / "evals" / f"n{n}.json")
+    data: dict[str, Any] = {}
+    for r in rows:
+        method, trained, n, seed = r["method"], int(r["trained_uavs"]), int(r["eval_uavs"]), int(r["seed"])
+        key, path = paths[(method, trained, n, seed)]
+        values = {m: [float(r[m])] for m in METRICS_ORDER}
+        try:
+            per_episode = json.loads(path.read_text()).get("per_episode")
+            if isinstance(per_episode, dict):
+                values = {m: [float(v) for v in per_episode[m]] for m in METRICS_ORDER}
+        except (OSError, json.JSONDecodeError, KeyError, TypeError):
+            pass
+        algorithm = method if trained == n else f"{method}-from-n{trained}"
+        step = {"step_count": int(r["train_episodes"]) * horizon[key], **values}
+        data.setdefault("ehcama", {}).setdefault(f"recon_n{n}", {}).setdefault(algorithm, {})[f"seed_{seed}"] = {
+            "step_0": step, "absolute_metrics": dict(values)}
+    return data
+
+
+METRICS_ORDER: tuple[str, ...] = ("return", "cfe", "coverage", "fairness", "energy")

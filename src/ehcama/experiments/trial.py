@@ -26,6 +26,7 @@ import numpy as np
 import torch
 
 from ehcama.evaluation import METRICS, run_episodes
+from ehcama.experiments.peers import is_peer, load_peer_controller, train_peer
 from ehcama.experiments.plan import TrialSpec
 from ehcama.io import atomic_write_json
 from ehcama.train import EVAL_SEED_OFFSET, resume, train
@@ -67,6 +68,8 @@ def is_finished(spec: TrialSpec, trial_dir: Path) -> bool:
 
 def _train(spec: TrialSpec, run_dir: Path) -> dict[str, Any]:
     """Train the run, resume it from its last checkpoint, or reuse it when it is finished."""
+    if is_peer(spec.method):
+        return train_peer(spec.method, spec.config, run_dir)
     if (run_dir / "config.json").is_file():
         return resume(run_dir, progress=False)
     return train(spec.train_config(), run_dir, progress=False)
@@ -85,7 +88,10 @@ def _curve(spec: TrialSpec, run_dir: Path) -> list[dict[str, Any]]:
 def _evaluate(spec: TrialSpec, run_dir: Path, uavs: int, episodes: int, device: torch.device) -> dict[str, Any]:
     from ehcama.agent import load_controller
 
-    cfg, controller = load_controller(run_dir, deterministic=True, seed=spec.seed, device=device)
+    if is_peer(spec.method):
+        cfg, controller, _ = load_peer_controller(run_dir, device=device)
+    else:
+        cfg, controller = load_controller(run_dir, deterministic=True, seed=spec.seed, device=device)
     scenario = replace(cfg.env, num_uavs=uavs)
     start = time.perf_counter()
     # The same evaluation episodes as the run's own evaluations: every method at a seed sees the same
@@ -94,7 +100,8 @@ def _evaluate(spec: TrialSpec, run_dir: Path, uavs: int, episodes: int, device: 
     width = max(1, min(episodes, 64, 2048 // uavs))
     per_episode = run_episodes(controller, scenario, episodes, seed=spec.seed + EVAL_SEED_OFFSET, num_envs=width, device=device)
     return {"uavs": uavs, "episodes": episodes, "wall_s": round(time.perf_counter() - start, 2),
-            **{m: float(np.mean(per_episode[m])) for m in METRICS}}  # fmt: skip
+            **{m: float(np.mean(per_episode[m])) for m in METRICS},
+            "per_episode": {m: [float(v) for v in per_episode[m]] for m in METRICS}}  # fmt: skip
 
 
 def execute_trial(spec: TrialSpec, trial_dir: Path, threads: int = 0) -> dict[str, Any]:
