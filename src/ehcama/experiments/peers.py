@@ -6,8 +6,8 @@ models (``MlpConfig.get_from_yaml()`` for the policy and the critic), nothing tu
 :mod:`ehcama.envs.benchmarl` task (the flat observation). A peer trial trains for the same number
 of environment steps as the grid's other methods (``ceil(episodes / num_envs) * num_envs *
 horizon`` of its training config); what is changed from BenchMARL's experiment defaults is only
-that budget (``max_n_frames``, and the collected frames per batch when one default batch is
-more than the whole budget), the devices, the seed, and no loggers, rendering, BenchMARL-side
+that budget (the number of iterations, and the frames per batch shrunk from BenchMARL's 6,000
+so that whole batches fit the budget, see :func:`_batches`), the devices, the seed, and no loggers, rendering, BenchMARL-side
 evaluation or checkpoints; and in the ``smoke`` preset (tests, seconds) a few optimizer steps
 per batch (:data:`SMOKE_OVERRIDES`) instead of BenchMARL's 45 minibatch passes or 1,000 steps,
 which take a minute per batch on a CPU. Its policy is saved in the trial's ``run/`` directory and evaluated by
@@ -75,6 +75,16 @@ def _import_benchmarl() -> Any:
     return algorithms
 
 
+def _batches(frames: int, default_batch: int, n_envs: int) -> tuple[int, int]:
+    """(frames per batch, iterations) that collect ``frames`` in as many batches as BenchMARL's
+    default batch size needs, each a multiple of its ``n_envs`` envs: BenchMARL itself would
+    round the budget up to whole default batches (18,000 frames for a 12,800-frame budget);
+    this trains within ``n_envs`` frames per batch below the budget (12,780), never above."""
+    iters = max(1, math.ceil(frames / default_batch))
+    batch = max(n_envs, frames // iters // n_envs * n_envs)
+    return batch, iters
+
+
 def _configs(algorithm: str) -> tuple[Any, Any, Any]:
     algorithms = _import_benchmarl()
     from benchmarl.experiment import ExperimentConfig
@@ -92,9 +102,11 @@ def _experiment(peer: str, cfg: TrainConfig, frames: int, save_folder: Path) -> 
 
     algo, model, exp_cfg = _configs(PEERS[peer])
     device = str(resolve_device(cfg.device))
-    exp_cfg.max_n_frames = frames
-    exp_cfg.on_policy_collected_frames_per_batch = min(exp_cfg.on_policy_collected_frames_per_batch, frames)
-    exp_cfg.off_policy_collected_frames_per_batch = min(exp_cfg.off_policy_collected_frames_per_batch, frames)
+    exp_cfg.max_n_frames = None
+    on_batch, on_iters = _batches(frames, exp_cfg.on_policy_collected_frames_per_batch, exp_cfg.on_policy_n_envs_per_worker)
+    off_batch, off_iters = _batches(frames, exp_cfg.off_policy_collected_frames_per_batch, exp_cfg.off_policy_n_envs_per_worker)
+    exp_cfg.on_policy_collected_frames_per_batch, exp_cfg.off_policy_collected_frames_per_batch = on_batch, off_batch
+    exp_cfg.max_n_iters = on_iters if algo.on_policy() else off_iters
     exp_cfg.sampling_device = exp_cfg.train_device = exp_cfg.buffer_device = device
     exp_cfg.loggers, exp_cfg.create_json, exp_cfg.render = [], False, False
     exp_cfg.evaluation, exp_cfg.checkpoint_at_end, exp_cfg.checkpoint_interval = False, False, 0

@@ -193,7 +193,11 @@ def make_plan(
     if len(set(methods)) != len(methods):
         raise ValueError(f"methods lists a method twice: {','.join(methods)}")
     if experiment == "transfer":
-        fixed = [m for m in methods if is_peer(m) or not get_method(m).sharing]
+        peers = [m for m in methods if is_peer(m)]
+        if peers:
+            raise ValueError(f"{', '.join(peers)}: the peer methods run only at their trained team size; "
+                             f"transfer accepts parameter-sharing methods: {', '.join(m for m in METHODS if get_method(m).sharing)}")
+        fixed = [m for m in methods if not get_method(m).sharing]
         if fixed:
             raise ValueError(f"{', '.join(fixed)} has one network per UAV and cannot run at another team size; "
                              f"transfer accepts parameter-sharing methods: {', '.join(m for m in METHODS if get_method(m).sharing)}")
