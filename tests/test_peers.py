@@ -18,7 +18,13 @@ from ehcama.envs.benchmarl import ReconTask, TaskConfig  # noqa: E402
 from ehcama.envs.policies import make_policy  # noqa: E402
 from ehcama.evaluation import run_episodes  # noqa: E402
 from ehcama.experiments import make_plan, run_experiment  # noqa: E402
-from ehcama.experiments.peers import PEERS, PeerController, env_steps, load_peer_controller, train_peer  # noqa: E402
+from ehcama.experiments.peers import (  # noqa: E402
+    PEERS,
+    PeerController,
+    env_steps,
+    load_peer_controller,
+    train_peer,
+)
 from ehcama.experiments.plan import train_config  # noqa: E402
 from ehcama.train import EVAL_SEED_OFFSET  # noqa: E402
 

@@ -154,7 +154,7 @@ def test_bad_seed_and_episode_are_rejected() -> None:
 
 def test_counter_based_uniforms_are_uniform_and_keyed() -> None:
     u = seeding.uniform(0, torch.arange(200), seeding.STREAM_UAV_POS, 500)
-    assert 0.0 <= float(u.min()) and float(u.max()) < 1.0
+    assert float(u.min()) >= 0.0 and float(u.max()) < 1.0
     assert abs(float(u.mean()) - 0.5) < 0.01 and abs(float(u.std()) - 12**-0.5) < 0.01
     # a row depends on its own (seed, episode, stream) only
     assert torch.equal(seeding.uniform(0, torch.tensor([150]), 0, 500)[0], u[150])

@@ -32,7 +32,7 @@ def test_every_step_equals_the_raw_env_across_resets() -> None:
     td = wrapped.reset()
     gen = torch.Generator().manual_seed(0)
     resets = 0
-    for t in range(3 * cfg.horizon + 2):
+    for _ in range(3 * cfg.horizon + 2):
         torch.testing.assert_close(td["agents", "observation"], obs.flat, rtol=0, atol=0)
         assert torch.equal(td["agents", "obs_uav"], obs.obs_uav) and torch.equal(td["poi"], obs.poi)
         assert torch.equal(td["episode", "index"].squeeze(-1), raw.episode_index)
@@ -44,7 +44,7 @@ def test_every_step_equals_the_raw_env_across_resets() -> None:
         assert torch.equal(nxt["agents", "reward"].squeeze(-1), reward)
         assert torch.equal(nxt["done"].squeeze(-1), done) and torch.equal(nxt["truncated"].squeeze(-1), done)
         assert not nxt["terminated"].any()
-        last = info["final_obs"] if "final_obs" in info else obs  # the real last observation
+        last = info.get("final_obs", obs)  # the real last observation
         assert torch.equal(nxt["agents", "observation"], last.flat) and torch.equal(nxt["agents", "state"], last.uav)
         if bool(done.any()):
             resets += 1

@@ -131,5 +131,5 @@ class ReconObs:
         if stored_a is not None and stored_b is not None:
             out.flat = pick(stored_a, stored_b)
         elif self.has_flat and other.has_flat:  # at least one pending: combine on demand
-            out.with_flat_source(lambda: pick(self.flat, other.flat))  # type: ignore[arg-type]
+            out.with_flat_source(lambda: pick(self.flat, other.flat))  # type: ignore[arg-type, return-value]
         return out

@@ -15,9 +15,9 @@ from typing import Any, Literal, NamedTuple
 import torch
 from torch import Tensor
 
+from ehcama.envs import seeding, spaces
 from ehcama.envs.config import ReconConfig
 from ehcama.envs.metrics import episode_metrics
-from ehcama.envs import seeding, spaces
 from ehcama.envs.obs import ReconObs
 
 ObsMode = Literal["graph", "flat", "both"]

@@ -138,7 +138,7 @@ class ReconTorchRLEnv(EnvBase):
     # ------------------------------------------------------------------ the API
     def _reset(self, tensordict: TensorDictBase | None = None, **kwargs: Any) -> TensorDictBase:
         mask = None
-        if tensordict is not None and "_reset" in tensordict.keys():
+        if tensordict is not None and "_reset" in tensordict.keys():  # noqa: SIM118 (a TensorDict)
             mask = tensordict.get("_reset").reshape(self.num_envs).to(self.device, torch.bool)
         if not self._started:
             self.env.reset()

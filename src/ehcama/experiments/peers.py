@@ -115,7 +115,7 @@ def _experiment(peer: str, cfg: TrainConfig, frames: int, save_folder: Path) -> 
         for name, value in SMOKE_OVERRIDES.items():
             setattr(exp_cfg, name, value)
     critic = model  # BenchMARL's default critic model is the same MLP config
-    task = ReconTask.RECON.get_task(config=cfg.env.to_dict())
+    task = ReconTask.RECON.get_task(config=cfg.env.to_dict())  # type: ignore[attr-defined]
     experiment = Experiment(task=task, algorithm_config=algo, model_config=model, critic_model_config=critic,
                             seed=cfg.seed, config=exp_cfg)  # fmt: skip
     return experiment, {"algorithm": asdict(algo), "model": asdict(model), "critic_model": asdict(critic),

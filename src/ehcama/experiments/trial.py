@@ -88,6 +88,7 @@ def _curve(spec: TrialSpec, run_dir: Path) -> list[dict[str, Any]]:
 def _evaluate(spec: TrialSpec, run_dir: Path, uavs: int, episodes: int, device: torch.device) -> dict[str, Any]:
     from ehcama.agent import load_controller
 
+    controller: Any
     if is_peer(spec.method):
         cfg, controller, _ = load_peer_controller(run_dir, device=device)
     else:
