@@ -98,3 +98,25 @@ def test_evaluation_through_the_wrapper_equals_ehcama_evaluate() -> None:
     assert final["done"].all() and final["episode", "index"].squeeze(-1).tolist() == list(range(episodes))
     for m in EPISODE_METRICS:
         np.testing.assert_array_equal(final["episode", m].squeeze(-1).numpy(), ours[m])
+
+
+def test_ehcama_evaluate_and_the_wrapper_on_the_same_seed_give_the_same_numbers(capsys) -> None:
+    import json
+
+    from ehcama.cli import app
+    from ehcama.envs.policies import HeuristicPolicy
+
+    with pytest.raises(SystemExit) as stop:
+        app.main(["evaluate", "--policy", "heuristic", "--uavs", "5", "--episodes", "6", "--seed", "99", "--json"])
+    assert stop.value.code == 0
+    cli = json.loads(capsys.readouterr().out)
+    env = ReconTorchRLEnv(ReconConfig(num_uavs=5), num_envs=6, seed=99)
+    heuristic = HeuristicPolicy()
+
+    def policy(td):  # the reference policy reads the inner env's state, as it does under `evaluate`
+        td["agents", "action"] = heuristic.act(env.env.observation, env.env)
+        return td
+
+    final = env.rollout(env.config.horizon, policy=policy, break_when_any_done=False)[:, -1]["next"]
+    for m in EPISODE_METRICS:
+        assert float(final["episode", m].double().mean()) == pytest.approx(cli[m], rel=1e-6)
