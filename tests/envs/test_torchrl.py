@@ -120,3 +120,16 @@ def test_ehcama_evaluate_and_the_wrapper_on_the_same_seed_give_the_same_numbers(
     final = env.rollout(env.config.horizon, policy=policy, break_when_any_done=False)[:, -1]["next"]
     for m in EPISODE_METRICS:
         assert float(final["episode", m].double().mean()) == pytest.approx(cli[m], rel=1e-6)
+
+
+def test_a_reset_restarts_an_auto_started_episode_once_it_was_stepped() -> None:
+    from torchrl.envs.utils import step_mdp
+
+    env = ReconTorchRLEnv(ReconConfig(num_uavs=2, num_pois=5, horizon=2), num_envs=2, seed=0)
+    td = env.reset()
+    for _ in range(3):  # episodes 0 and 1 end at step 2; the inner env starts 2 and 3; step 3 plays them
+        td["agents", "action"] = torch.zeros(2, 2, 2)
+        td = step_mdp(env.step(td))
+    assert env.env.episode_index.tolist() == [2, 3] and env.env.t.tolist() == [1, 1]
+    env.reset()
+    assert env.env.episode_index.tolist() == [4, 5] and env.env.t.tolist() == [0, 0]

@@ -77,7 +77,7 @@ class ReconTorchRLEnv(EnvBase):
         self.num_envs = num_envs
         self.n_agents = self.config.num_uavs
         self.group_map = {GROUP: [f"uav_{i}" for i in range(self.n_agents)]}
-        # envs whose next episode the inner env has already started (auto-reset, set_seed)
+        # envs whose inner env has started a new episode not stepped yet (auto-reset, set_seed)
         self._fresh = torch.zeros(num_envs, dtype=torch.bool, device=dev)
         self._started = False
         self._make_specs()
@@ -162,7 +162,7 @@ class ReconTorchRLEnv(EnvBase):
         else:
             episode = self._episode_now()
         index = info["episode_index"]
-        self._fresh = self._fresh | done
+        self._fresh = done.clone()  # a fresh episode that was stepped is fresh no more
         fields = self._obs_td(obs, episode, index)
         fields[GROUP]["reward"] = reward.unsqueeze(-1)
         d = done.unsqueeze(-1)
