@@ -13,7 +13,7 @@ from dataclasses import replace
 
 import pytest
 import torch
-from hypothesis import HealthCheck, Phase, example, given, settings
+from hypothesis import HealthCheck, example, given, settings
 from hypothesis import strategies as st
 
 from ehcama.config import TrainConfig, check_trainable, planned_updates, preset
@@ -168,9 +168,7 @@ def test_random_invalid_actions_raise_one_line_and_change_nothing(num_uavs, num_
     env.step(torch.zeros(B, N, 2))
 
 
-@pytest.mark.xfail(strict=True, reason="ReconEnv.reset(state=...) resets the envs (and applies the good fields) "
-                   "before it validates the state, so a rejected state changes the env; to be fixed in recon.py")  # fmt: skip
-@settings(PROPERTY, phases=(Phase.explicit, Phase.reuse, Phase.generate))  # no shrinking while it is known to fail
+@settings(PROPERTY)
 @given(num_uavs=st.integers(1, 200), num_envs=st.integers(1, 3), seed=st.integers(0, 2**31 - 1), data=st.data())
 def test_random_invalid_states_raise_one_line_and_change_nothing(num_uavs, num_envs, seed, data):
     env, gen = _stepped_env(num_uavs, num_envs, seed)

@@ -363,8 +363,7 @@ class ReconEnv:
             episode: the index of the first episode to start (the reset envs run ``episode``,
                 ``episode + 1``, ... in env order); default: the next ones of the seed.
         """
-        if seed is not None:
-            self._seed(seed)
+        # every argument is checked before anything changes: a rejected reset leaves the env as it was
         if episode is not None and (isinstance(episode, bool) or not isinstance(episode, int) or episode < 0):
             raise ValueError(f"episode must be a non-negative integer or None, got {episode!r}")
         B = self.num_envs
@@ -374,13 +373,17 @@ class ReconEnv:
             mask_t = torch.as_tensor(mask, device=self.device)
             if mask_t.shape != (B,) or mask_t.dtype != torch.bool:
                 raise ValueError(f"reset mask must be a bool tensor of shape ({B},), got {tuple(mask_t.shape)} {mask_t.dtype}")
+        given = self._checked_state(state) if state is not None else {}
+        if seed is not None:
+            self._seed(seed)
         self._reset_where(mask_t, episode)
-        if state is not None:
-            self._apply_state(state, mask_t)
+        for key, tensor in given.items():
+            setattr(self, key, torch.where(mask_t.view(-1, 1, 1), tensor.clone(), getattr(self, key)))
         self._obs = self._observe_now()
         return self._obs
 
-    def _apply_state(self, state: dict[str, Any], mask: Tensor) -> None:
+    def _checked_state(self, state: dict[str, Any]) -> dict[str, Tensor]:
+        """The fields of a ``reset(state=...)`` as ``(B, ., 2)`` tensors, each checked (changes nothing)."""
         c = self.config
         shapes = {"uav_pos": (c.num_uavs, 2), "uav_vel": (c.num_uavs, 2), "poi_pos": (c.num_pois, 2)}
         unknown = sorted(set(state) - set(shapes))
@@ -388,6 +391,7 @@ class ReconEnv:
             raise ValueError(f"unknown state key(s) {', '.join(unknown)}; accepted: uav_pos, uav_vel, poi_pos")
         if "uav_pos" not in state:
             raise ValueError("state must give 'uav_pos' (B,N,2); 'uav_vel' and 'poi_pos' are optional")
+        checked: dict[str, Tensor] = {}
         for key, value in state.items():
             tensor = torch.as_tensor(value, dtype=torch.float32, device=self.device)
             want = shapes[key]
@@ -404,8 +408,8 @@ class ReconEnv:
                 raise ValueError(f"state[{key!r}] must lie in the area [0, {c.area:g}]^2")
             if key == "uav_vel" and (tensor.norm(dim=-1) > c.v_max + 1e-5).any():
                 raise ValueError(f"state['uav_vel'] speeds must be <= v_max = {c.v_max:g}")
-            current = getattr(self, key)
-            setattr(self, key, torch.where(mask.view(-1, 1, 1), tensor.clone(), current))
+            checked[key] = tensor
+        return checked
 
     # ------------------------------------------------------------------ the step
     def _as_actions(self, actions: Tensor) -> Tensor:
