@@ -6,6 +6,7 @@ import csv
 import json
 import shutil
 
+import numpy as np
 import pytest
 
 from ehcama.cli import main
@@ -125,6 +126,27 @@ def test_local_backend_writes_the_result_files_and_skips_finished_trials(tmp_pat
     assert read(tmp_path / "scalability.csv") == rows
     record = json.loads((tmp_path / "scalability.json").read_text())
     assert [r["ran"] for r in record["runs"]] == [4, 0]
+
+
+def test_result_files_hold_the_few_seed_statistics_of_every_episode(tmp_path):
+    from scipy import stats
+
+    plan = make_plan("scalability", "smoke", methods=("ehcama", "sac"), uavs=(4,), seeds=(0, 1))
+    run_experiment(plan, tmp_path, backend="local", echo=lambda *_: None)
+    md = (tmp_path / "scalability.md").read_text()
+    assert "Few-seed statistics (rliable" in md
+    per_episode = [json.loads(p.read_text())["per_episode"]["cfe"] for p in sorted(tmp_path.glob("trials/sac-*/evals/n4.json"))]
+    assert len(per_episode) == 2 and len(per_episode[0]) == plan.trials[0].eval_episodes[0]
+    sac = next(line for line in md.splitlines() if line.startswith("| sac | 4 | 4 | 2 x "))
+    cells = [c.strip() for c in sac.strip("|").split("|")]
+    iqm = float(cells[4].split(" ")[0])
+    assert iqm == pytest.approx(stats.trim_mean(np.ravel(per_episode), 0.25), abs=5e-4)
+    p_cfe = float(cells[6].split(" ")[0])
+    assert 0.0 <= p_cfe <= 1.0
+    ehcama = next(line for line in md.splitlines() if line.startswith("| ehcama | 4 | 4 | 2 x "))
+    assert ehcama.rstrip().endswith("|  |  |")  # no probability of EHCAMA against itself
+    marl = json.loads((tmp_path / "marl_eval.json").read_text())
+    assert marl["ehcama"]["recon_n4"]["sac"]["seed_0"]["absolute_metrics"]["cfe"] in per_episode
 
 
 # ---------------------------------------------------------------- the real Ray path, the CLI and the figures

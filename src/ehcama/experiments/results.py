@@ -21,6 +21,8 @@ from collections import defaultdict
 from pathlib import Path
 from typing import Any
 
+import numpy as np
+
 from ehcama.experiments.peers import is_peer
 from ehcama.experiments.plan import ExperimentPlan
 from ehcama.experiments.runner import trial_dir
@@ -145,9 +147,11 @@ def write_results(plan: ExperimentPlan, out: Path) -> dict[str, Any]:
     if plan.experiment == "ablation":
         paths["curves"] = out / "ablation_curves.csv"
         write_result_file(paths["curves"], _csv(curves, CURVE_FIELDS))
-    write_result_file(paths["md"], markdown(plan, rows, curves if plan.experiment == "ablation" else []))
+    values = per_episode_values(plan, out, rows)
+    text = markdown(plan, rows, curves if plan.experiment == "ablation" else []) + rliable_tables(plan, values)
+    write_result_file(paths["md"], text)
     paths["marl_eval"] = out / "marl_eval.json"
-    write_result_file(paths["marl_eval"], json.dumps(marl_eval(plan, out, rows), indent=2, sort_keys=True) + "\n")
+    write_result_file(paths["marl_eval"], json.dumps(marl_eval(plan, rows, values), indent=2, sort_keys=True) + "\n")
     return {"rows": len(rows), "missing": missing, "paths": paths}
 
 
@@ -163,7 +167,75 @@ def write_result_file(path: Path, text: str) -> None:
         ) from None
 
 
-def marl_eval(plan: ExperimentPlan, out: Path, rows: list[dict[str, Any]]) -> dict[str, Any]:
+def per_episode_values(plan: ExperimentPlan, out: Path, rows: list[dict[str, Any]]) -> dict[tuple[str, int, int, int], dict[str, list[float]]]:
+    """``{(method, trained N, evaluated N, seed): {metric: per-episode values}}`` of the rows,
+    read from ``trials/KEY/evals/nN.json`` (an evaluation written before the per-episode values
+    were kept, or not found here, gives the row's mean as its one value)."""
+    from ehcama.experiments.runner import trial_dir
+
+    paths = {(spec.method, spec.uavs, n, spec.seed): trial_dir(out, spec) / "evals" / f"n{n}.json"
+             for spec in plan.trials for n in spec.evals}  # fmt: skip
+    values: dict[tuple[str, int, int, int], dict[str, list[float]]] = {}
+    for r in rows:
+        key = (r["method"], int(r["trained_uavs"]), int(r["eval_uavs"]), int(r["seed"]))
+        found = {m: [float(r[m])] for m in METRICS_ORDER}
+        try:
+            per_episode = json.loads(paths[key].read_text()).get("per_episode")
+            if isinstance(per_episode, dict):
+                found = {m: [float(v) for v in per_episode[m]] for m in METRICS_ORDER}
+        except (OSError, json.JSONDecodeError, KeyError, TypeError):
+            pass
+        values[key] = found
+    return values
+
+
+def rliable_tables(plan: ExperimentPlan, values: dict[tuple[str, int, int, int], dict[str, list[float]]],
+                   metrics: tuple[str, ...] = ("cfe", "return")) -> str:  # fmt: skip
+    """The few-seed statistics (:mod:`ehcama.experiments.rlstats`) as Markdown: per method and
+    (trained N, evaluated N) the IQM over seeds and evaluation episodes with stratified-bootstrap
+    95% intervals, and the probability that EHCAMA beats each other method there."""
+    from ehcama.experiments.rlstats import improvement_probabilities, iqm_intervals
+
+    groups: dict[tuple[str, int, int], dict[int, dict[str, list[float]]]] = defaultdict(dict)
+    for (method, trained, n, seed), v in values.items():
+        groups[(method, trained, n)][seed] = v
+    matrices: dict[str, dict[tuple[str, int, int], np.ndarray]] = {m: {} for m in metrics}
+    for key, by_seed in groups.items():
+        lengths = {len(v[metrics[0]]) for v in by_seed.values()}
+        if len(lengths) != 1:  # seeds evaluated on different numbers of episodes: no matrix
+            continue
+        for m in metrics:
+            matrices[m][key] = np.array([by_seed[s][m] for s in sorted(by_seed)])
+    order = {m: i for i, m in enumerate(plan.methods)}
+    keys = sorted(matrices[metrics[0]], key=lambda k: (k[1], k[2], order.get(k[0], len(order))))
+    if not keys:
+        return ""
+    iqm = {m: iqm_intervals({f"{k}": matrices[m][k] for k in keys}) for m in metrics}
+    text = ("\nFew-seed statistics (rliable; Agarwal et al. 2021): interquartile mean over seeds and evaluation "
+            "episodes [stratified-bootstrap 95% interval], and P(EHCAMA > method) [95% interval] on the same episodes "
+            "(0.5: no difference).\n\n"
+            "| method | trained N | evaluated N | seeds x episodes | " + " | ".join(f"IQM {m}" for m in metrics)
+            + " | " + " | ".join(f"P(ehcama > method) {m}" for m in metrics) + " |\n"
+            "|---|---:|---:|---:|" + "---|" * (2 * len(metrics)) + "\n")  # fmt: skip
+    for k in keys:
+        method, trained, n = k
+        ref = ("ehcama", trained, n)
+        probs = []
+        for m in metrics:
+            other = matrices[m][k]
+            if method == "ehcama" or ref not in matrices[m] or matrices[m][ref].shape[1] != other.shape[1]:
+                probs.append("")
+                continue
+            p = improvement_probabilities(matrices[m][ref], {method: other})[method]
+            probs.append(_cell(p))
+        shape = matrices[metrics[0]][k].shape
+        text += (f"| {label(method)} | {trained} | {n} | {shape[0]} x {shape[1]} | "
+                 + " | ".join(_cell(iqm[m][f"{k}"]) for m in metrics) + " | " + " | ".join(probs) + " |\n")  # fmt: skip
+    return text
+
+
+def marl_eval(plan: ExperimentPlan, rows: list[dict[str, Any]],
+              values: dict[tuple[str, int, int, int], dict[str, list[float]]]) -> dict[str, Any]:  # fmt: skip
     """The rows in marl-eval's JSON format (as BenchMARL's ``JsonWriter`` writes it)::
 
         {"ehcama": {"recon_n<N>": {"<method>": {"seed_<s>": {
@@ -172,33 +244,18 @@ def marl_eval(plan: ExperimentPlan, out: Path, rows: list[dict[str, Any]]) -> di
 
     One task per evaluated team size; a policy run at another N than it was trained at is the
     algorithm ``<method>-from-n<trained N>``. Every policy is evaluated once, at the end of its
-    training, so ``step_0`` and ``absolute_metrics`` hold the same episodes (the per-episode
-    values from ``trials/KEY/evals/nN.json``; the mean alone for evaluations written before
-    they were kept).
+    training, so ``step_0`` and ``absolute_metrics`` hold the same episodes (``values``, from
+    :func:`per_episode_values`).
     """
-    from ehcama.experiments.runner import trial_dir
-
-    horizon = {}
-    paths = {}
-    for spec in plan.trials:
-        horizon[spec.key] = int(spec.config["env"]["horizon"])
-        for n in spec.evals:
-            paths[(spec.method, spec.uavs, n, spec.seed)] = (spec.key, trial_dir(out, spec) / "evals" / f"n{n}.json")
+    horizon = {(spec.method, spec.uavs, spec.seed): int(spec.config["env"]["horizon"]) for spec in plan.trials}
     data: dict[str, Any] = {}
     for r in rows:
         method, trained, n, seed = r["method"], int(r["trained_uavs"]), int(r["eval_uavs"]), int(r["seed"])
-        key, path = paths[(method, trained, n, seed)]
-        values = {m: [float(r[m])] for m in METRICS_ORDER}
-        try:
-            per_episode = json.loads(path.read_text()).get("per_episode")
-            if isinstance(per_episode, dict):
-                values = {m: [float(v) for v in per_episode[m]] for m in METRICS_ORDER}
-        except (OSError, json.JSONDecodeError, KeyError, TypeError):
-            pass
+        episode_values = values[(method, trained, n, seed)]
         algorithm = method if trained == n else f"{method}-from-n{trained}"
-        step = {"step_count": int(r["train_episodes"]) * horizon[key], **values}
+        step = {"step_count": int(r["train_episodes"]) * horizon[(method, trained, seed)], **episode_values}
         data.setdefault("ehcama", {}).setdefault(f"recon_n{n}", {}).setdefault(algorithm, {})[f"seed_{seed}"] = {
-            "step_0": step, "absolute_metrics": dict(values)}
+            "step_0": step, "absolute_metrics": dict(episode_values)}
     return data
 
 
