@@ -174,7 +174,7 @@ def test_smoke_experiments_through_ray_share_runs_and_redraw_from_files(tmp_path
     for name in ("scalability.csv", "transfer.csv", "ablation_curves.csv"):
         shutil.copy(out / name, copy / name)
     assert main(["plot", str(copy)]) == 0
-    assert sorted(p.name for p in copy.glob("*.png")) == ["ablation.png", "scalability.png", "transfer.png"]
+    assert sorted(p.name for p in copy.glob("*.png")) == ["ablation.png", "scalability.png", "scalability_cost.png", "transfer.png"]
     # A request no node can hold is refused instead of waiting forever.
     assert main(["experiment", "scalability", *common, "--gpus-per-trial", "1", "--out", str(tmp_path / "gpu")]) == 2
     assert "--gpus-per-trial 1 is more than this machine has" in capsys.readouterr().err

@@ -7,6 +7,9 @@
   that N.
 - ``ablation.png``: CFE of the periodic evaluations against training episodes, one line per
   method, band over seeds.
+- ``scalability_cost.png``: what a score costs: CFE and return of every run trained and evaluated
+  at one N (20 where the grid has it) against its training wall time, one point per seed and
+  the mean over seeds with its 95% bootstrap interval in both directions.
 """
 
 from __future__ import annotations
@@ -108,8 +111,38 @@ def ablation_figure(csv_path: Path, out: Path) -> Path:
     return save_figure(fig, out)
 
 
+def cost_figure(csv_path: Path, out: Path, uavs: int = 20) -> Path:
+    rows = [r for r in read_rows(csv_path) if r["trained_uavs"] == r["eval_uavs"]]
+    sizes = sorted({int(r["eval_uavs"]) for r in rows})
+    if not sizes:
+        raise ValueError(f"{csv_path} holds no run evaluated at the N it was trained at")
+    n = uavs if uavs in sizes else min(sizes, key=lambda s: abs(s - uavs))
+    rows = [r for r in rows if int(r["eval_uavs"]) == n]
+    stats = group_stats(rows, ("method",), ("train_wall_s", "cfe", "return"))
+    fig, axes = plt.subplots(1, 2, figsize=(11, 4.5))
+    for ax, (metric, label) in zip(axes, (("cfe", "CFE"), ("return", "return (mean per UAV)")), strict=True):
+        for method in _methods(rows):
+            mine = [r for r in rows if r["method"] == method]
+            style = {"marker": "s", "mfc": "none"} if is_peer(method) else {"marker": "o"}
+            ax.scatter([r["train_wall_s"] for r in mine], [r[metric] for r in mine], color=COLOURS.get(method), alpha=0.35,
+                       marker=style["marker"], s=18)  # fmt: skip
+            st = next(s for s in stats if s["method"] == method)
+            (wx, wlo, whi), (my, mlo, mhi) = st["train_wall_s"], st[metric]
+            ax.errorbar([wx], [my], xerr=[[wx - wlo], [whi - wx]], yerr=[[my - mlo], [mhi - my]], color=COLOURS.get(method),
+                        capsize=3, label=method_label(method), **style)  # fmt: skip
+        ax.set_xscale("log")
+        ax.set_xlabel("training wall time per run (s, log scale)")
+        ax.set_ylabel(label)
+        ax.grid(alpha=0.3, which="both")
+    axes[0].legend(fontsize=7)
+    fig.suptitle(f"Score against training wall time at N = {n} (points: seeds; bars: mean and 95% bootstrap interval)")
+    fig.tight_layout()
+    return save_figure(fig, out)
+
+
 FIGURES = {
     "scalability": ("scalability.csv", scalability_figure),
+    "scalability_cost": ("scalability.csv", cost_figure),
     "transfer": ("transfer.csv", transfer_figure),
     "ablation": ("ablation_curves.csv", ablation_figure),
 }
@@ -120,7 +153,7 @@ def draw(out_dir: Path, experiments: tuple[str, ...] | None = None) -> list[Path
     out_dir = Path(out_dir)
     drawn = []
     for name, (source, fn) in FIGURES.items():
-        if experiments is not None and name not in experiments:
+        if experiments is not None and name.split("_")[0] not in experiments:
             continue
         path = out_dir / source
         if path.is_file() and path.stat().st_size > 0 and len(read_rows(path)) > 0:
