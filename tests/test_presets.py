@@ -65,3 +65,13 @@ def test_pettingzoo_view_is_exported():
     from ehcama.envs.pettingzoo_env import ReconParallelEnv as direct
 
     assert ReconParallelEnv is direct
+
+
+def test_a_shorter_run_shortens_the_presets_intervals_not_the_users(capsys):
+    assert main(["train", "--episodes", "100", "--print-config"]) == 0  # quick evaluates every 160
+    data = json.loads(capsys.readouterr().out)
+    assert (data["episodes"], data["eval_every"], data["checkpoint_every"]) == (100, 100, 100)
+    assert main(["train", "--episodes", "100", "--set", "eval_every=160", "--print-config"]) == 0
+    assert json.loads(capsys.readouterr().out)["eval_every"] == 160  # given: left to the check, which refuses it
+    assert main(["train", "--episodes", "100", "--set", "eval_every=160", "--no-progress"]) == 2
+    assert "TrainConfig.eval_every (160) is longer than the run" in capsys.readouterr().err

@@ -398,7 +398,7 @@ BAD_CLI = [
      "TrainConfig.warmup_timeslots (301) is longer than the whole run: 300 timeslots"),
     (["train", "--preset", "smoke", "--set", "updates_per_timeslot=0.001"],
      "TrainConfig.updates_per_timeslot (0.001) with warmup_timeslots 100 and batch_size 16 makes no update"),
-    (["train", "--preset", "smoke", "--episodes", "4"], "TrainConfig.eval_every (8) is longer than the run (episodes 4)"),
+    (["train", "--preset", "smoke", "--episodes", "4", "--set", "eval_every=8"], "TrainConfig.eval_every (8) is longer than the run (episodes 4)"),
     (["train", "--preset", "smoke", "--set", "checkpoint_every=13"],
      "TrainConfig.checkpoint_every (13) is longer than the run (episodes 12): no periodic checkpoint"),
     (["train", "--preset", "smoke", "--method", "variant-b", "--set", "rollout_length=76"],

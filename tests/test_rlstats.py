@@ -7,7 +7,7 @@ import numpy as np
 import pytest
 from scipy import stats
 
-from ehcama.experiments.rlstats import improvement_probabilities, iqm_intervals
+from ehcama.experiments.rlstats import improvement_probabilities, iqm_intervals, probability_of_improvement
 
 
 def test_iqm_is_the_mean_of_the_middle_half_over_seeds_and_episodes():
@@ -49,3 +49,13 @@ def test_bad_score_matrices_are_refused():
         iqm_intervals({"a": np.array([[1.0, np.nan]])})
     with pytest.raises(ValueError, match="same episodes"):
         improvement_probabilities(np.ones((2, 3)), {"b": np.ones((2, 4))})
+
+
+def test_the_vectorised_probability_equals_rliables():
+    from rliable import metrics
+
+    rng = np.random.default_rng(2)
+    x = rng.integers(0, 4, size=(5, 12)).astype(float)  # integer scores: ties in many columns
+    y = rng.integers(0, 4, size=(3, 12)).astype(float)
+    assert probability_of_improvement(x, y) == pytest.approx(metrics.probability_of_improvement(x, y))
+    assert probability_of_improvement(x, x) == pytest.approx(0.5)

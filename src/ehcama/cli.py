@@ -243,7 +243,7 @@ def train(ctx: click.Context, method: str, uavs: int, preset_name: str, seed: in
     import time
 
     from ehcama.algos import get_method
-    from ehcama.config import PRESETS, preset
+    from ehcama.config import PRESETS, fit_intervals, preset
     from ehcama.train import resume as resume_training
     from ehcama.train import train as run_training
 
@@ -269,7 +269,7 @@ def train(ctx: click.Context, method: str, uavs: int, preset_name: str, seed: in
     if episodes is not None:
         _positive("--episodes", episodes)
         extra["episodes"] = episodes
-    cfg = preset(preset_name, method=method, num_uavs=uavs, seed=seed).with_overrides(extra)
+    cfg = fit_intervals(preset(preset_name, method=method, num_uavs=uavs, seed=seed).with_overrides(extra), extra)
     get_method(cfg.method)
     if print_config:
         click.echo(json.dumps(cfg.to_dict(), indent=2))

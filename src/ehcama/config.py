@@ -13,6 +13,7 @@ the same configuration to a budget:
 from __future__ import annotations
 
 import math
+from collections.abc import Collection
 from dataclasses import asdict, dataclass, field, fields, replace
 from typing import Any, Literal
 
@@ -294,6 +295,19 @@ def planned_updates(cfg: TrainConfig, off_policy: bool = True) -> int:
     return updates
 
 
+INTERVALS: tuple[str, ...] = ("eval_every", "checkpoint_every")
+"""Fields that are intervals in training episodes (0: only at the end of the run)."""
+
+
+def fit_intervals(cfg: TrainConfig, given: Collection[str]) -> TrainConfig:
+    """``cfg`` with each interval that the user did not give (a preset's or a budget's) shortened
+    to the run when it is longer: ``--episodes 100`` on a preset that evaluates every 160 then
+    evaluates once, at the end. An interval the user gave (``given``) is left for
+    :func:`check_trainable` to refuse."""
+    fitted = {name: cfg.episodes for name in INTERVALS if name not in given and getattr(cfg, name) > cfg.episodes}
+    return replace(cfg, **fitted) if fitted else cfg
+
+
 def check_trainable(cfg: TrainConfig, off_policy: bool = True) -> None:
     """Refuse a config whose run could not do what it says: no periodic evaluation or checkpoint
     although one was asked for, or a learner that would never update.
@@ -306,7 +320,7 @@ def check_trainable(cfg: TrainConfig, off_policy: bool = True) -> None:
     Raises:
         ValueError: one line naming the fields and what would happen.
     """
-    for name, what in (("eval_every", "no periodic evaluation"), ("checkpoint_every", "no periodic checkpoint")):
+    for name, what in zip(INTERVALS, ("no periodic evaluation", "no periodic checkpoint"), strict=True):
         every = getattr(cfg, name)
         if every > cfg.episodes:
             raise ValueError(

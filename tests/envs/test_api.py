@@ -121,7 +121,8 @@ def test_episode_k_is_the_same_at_any_batch_width(layout: str) -> None:
 @pytest.mark.parametrize("policy", ["random", "hover", "heuristic"])
 def test_evaluation_does_not_depend_on_the_batch_width(policy: str) -> None:
     cfg = ReconConfig(num_uavs=5, num_pois=20, horizon=8)
-    runs = [run_episodes(make_policy(policy, seed=4), cfg, 7, seed=99, num_envs=w) for w in (1, 3, 7, 64)]
+    # 70 episodes: one at a time, in rounds of 3 (the last one partial), 7 and 64 (one full, one partial)
+    runs = [run_episodes(make_policy(policy, seed=4), cfg, 70, seed=99, num_envs=w) for w in (1, 3, 7, 64)]
     for other in runs[1:]:
         for key, values in runs[0].items():
             np.testing.assert_array_equal(other[key], values)
@@ -148,8 +149,9 @@ def test_state_dict_continues_the_episode_numbering() -> None:
 def test_bad_seed_and_episode_are_rejected() -> None:
     with pytest.raises(ValueError, match=r"seed must be an integer in \[0, 2\*\*63 - 1\]"):
         ReconEnv(CFG, seed=-1)
-    with pytest.raises(ValueError, match="episode must be a non-negative integer"):
-        ReconEnv(CFG).reset(episode=-2)
+    for bad in (-2, 2**63, True):
+        with pytest.raises(ValueError, match=r"episode must be an integer in \[0, 2\*\*63 - 1\] or None"):
+            ReconEnv(CFG).reset(episode=bad)
 
 
 def test_counter_based_uniforms_are_uniform_and_keyed() -> None:

@@ -364,8 +364,8 @@ class ReconEnv:
                 ``episode + 1``, ... in env order); default: the next ones of the seed.
         """
         # every argument is checked before anything changes: a rejected reset leaves the env as it was
-        if episode is not None and (isinstance(episode, bool) or not isinstance(episode, int) or episode < 0):
-            raise ValueError(f"episode must be a non-negative integer or None, got {episode!r}")
+        if episode is not None and (isinstance(episode, bool) or not isinstance(episode, int) or not 0 <= episode <= seeding.MAX_SEED):
+            raise ValueError(f"episode must be an integer in [0, 2**63 - 1] or None, got {episode!r}")
         B = self.num_envs
         if mask is None:
             mask_t = torch.ones(B, dtype=torch.bool, device=self.device)

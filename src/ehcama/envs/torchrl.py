@@ -32,7 +32,7 @@ from tensordict import TensorDict, TensorDictBase
 from torchrl.data import Bounded, Categorical, Composite, Unbounded
 from torchrl.envs import EnvBase
 
-from ehcama.envs import spaces
+from ehcama.envs import seeding, spaces
 from ehcama.envs.config import ReconConfig
 from ehcama.envs.metrics import episode_metrics
 from ehcama.envs.obs import ReconObs
@@ -170,8 +170,8 @@ class ReconTorchRLEnv(EnvBase):
         return TensorDict(fields, batch_size=self.batch_size, device=self.device)
 
     def _set_seed(self, seed: int | None) -> None:
-        """Reseed: the next reset starts episodes 0 .. B-1 of ``seed``."""
-        self.env.reset(seed=seed)
+        """Reseed: the next reset starts episodes 0 .. B-1 of ``seed`` (None: a fresh seed)."""
+        self.env.reset(seed=seeding.fresh_seed() if seed is None else seed)
         self._started, self._fresh = True, torch.ones_like(self._fresh)
 
     def __repr__(self) -> str:

@@ -96,6 +96,7 @@ def _configs(algorithm: str) -> tuple[Any, Any, Any]:
 
 def _experiment(peer: str, cfg: TrainConfig, frames: int, save_folder: Path) -> Any:
     """A BenchMARL experiment of ``peer`` on ``cfg``'s scenario and seed, ``frames`` env steps."""
+    _import_benchmarl()  # first: its one-line error when BenchMARL is missing
     from benchmarl.experiment import Experiment
 
     from ehcama.envs.benchmarl import ReconTask
@@ -137,6 +138,7 @@ def train_peer(peer: str, config: dict[str, Any], run_dir: Path) -> dict[str, An
         return record["result"]
     cfg = base_config(config)
     frames = env_steps(cfg)
+    _import_benchmarl()  # before anything is written
     run_dir.mkdir(parents=True, exist_ok=True)
     start = time.perf_counter()
     with tempfile.TemporaryDirectory(dir=run_dir, prefix=".benchmarl-") as tmp:

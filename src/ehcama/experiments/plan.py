@@ -30,7 +30,7 @@ from dataclasses import dataclass, field
 from typing import Any
 
 from ehcama.algos import METHODS, get_method
-from ehcama.config import PRESETS, TrainConfig, check_trainable, preset
+from ehcama.config import PRESETS, TrainConfig, check_trainable, fit_intervals, preset
 from ehcama.experiments.peers import PEERS, is_peer
 from ehcama.train import is_off_policy
 
@@ -155,7 +155,7 @@ def train_config(preset_name: str, method: str, uavs: int, seed: int, overrides:
     overrides, then the user's."""
     cfg = preset(preset_name, method=method, num_uavs=uavs, seed=seed)
     cfg = cfg.with_overrides(BUDGETS[preset_name].overrides)
-    cfg = cfg.with_overrides(overrides) if overrides else cfg
+    cfg = fit_intervals(cfg.with_overrides(overrides), overrides) if overrides else cfg
     check_trainable(cfg, off_policy=is_off_policy(method))  # refused before any trial starts
     return cfg
 

@@ -23,6 +23,7 @@ from typing import Any
 
 import numpy as np
 
+from ehcama.evaluation import METRICS
 from ehcama.experiments.peers import is_peer
 from ehcama.experiments.plan import ExperimentPlan
 from ehcama.experiments.runner import trial_dir
@@ -147,7 +148,7 @@ def write_results(plan: ExperimentPlan, out: Path) -> dict[str, Any]:
     if plan.experiment == "ablation":
         paths["curves"] = out / "ablation_curves.csv"
         write_result_file(paths["curves"], _csv(curves, CURVE_FIELDS))
-    values = per_episode_values(plan, out, rows)
+    values = per_episode_values(rows)
     text = markdown(plan, rows, curves if plan.experiment == "ablation" else []) + rliable_tables(plan, values)
     write_result_file(paths["md"], text)
     paths["marl_eval"] = out / "marl_eval.json"
@@ -167,25 +168,17 @@ def write_result_file(path: Path, text: str) -> None:
         ) from None
 
 
-def per_episode_values(plan: ExperimentPlan, out: Path, rows: list[dict[str, Any]]) -> dict[tuple[str, int, int, int], dict[str, list[float]]]:
-    """``{(method, trained N, evaluated N, seed): {metric: per-episode values}}`` of the rows,
-    read from ``trials/KEY/evals/nN.json`` (an evaluation written before the per-episode values
-    were kept, or not found here, gives the row's mean as its one value)."""
-    from ehcama.experiments.runner import trial_dir
-
-    paths = {(spec.method, spec.uavs, n, spec.seed): trial_dir(out, spec) / "evals" / f"n{n}.json"
-             for spec in plan.trials for n in spec.evals}  # fmt: skip
+def per_episode_values(rows: list[dict[str, Any]]) -> dict[tuple[str, int, int, int], dict[str, list[float]]]:
+    """``{(method, trained N, evaluated N, seed): {metric: per-episode values}}`` of the rows (a
+    row written before the per-episode values were kept gives its mean as its one value)."""
     values: dict[tuple[str, int, int, int], dict[str, list[float]]] = {}
     for r in rows:
         key = (r["method"], int(r["trained_uavs"]), int(r["eval_uavs"]), int(r["seed"]))
-        found = {m: [float(r[m])] for m in METRICS_ORDER}
-        try:
-            per_episode = json.loads(paths[key].read_text()).get("per_episode")
-            if isinstance(per_episode, dict):
-                found = {m: [float(v) for v in per_episode[m]] for m in METRICS_ORDER}
-        except (OSError, json.JSONDecodeError, KeyError, TypeError):
-            pass
-        values[key] = found
+        per_episode = r.get("per_episode")
+        if isinstance(per_episode, dict) and all(m in per_episode for m in METRICS):
+            values[key] = {m: [float(v) for v in per_episode[m]] for m in METRICS}
+        else:
+            values[key] = {m: [float(r[m])] for m in METRICS}
     return values
 
 
@@ -259,4 +252,3 @@ def marl_eval(plan: ExperimentPlan, rows: list[dict[str, Any]],
     return data
 
 
-METRICS_ORDER: tuple[str, ...] = ("return", "cfe", "coverage", "fairness", "energy")

@@ -70,6 +70,17 @@ def iqm_intervals(
     return {k: (float(point[k][0]), float(interval[k][0][0]), float(interval[k][1][0])) for k in checked}
 
 
+def probability_of_improvement(scores_x: np.ndarray, scores_y: np.ndarray) -> float:
+    """``P(X > Y)`` averaged over episodes (columns): rliable's ``probability_of_improvement``
+    (the Mann-Whitney U statistic over the runs of each column, over ``n_x * n_y``, ties counting
+    one half) computed for all columns at once. rliable loops over the columns in Python with one
+    scipy call each, which made a bootstrap of 100 episodes take minutes per pair; the values are
+    the same (``tests/test_rlstats.py`` compares them)."""
+    x, y = np.asarray(scores_x)[:, None, :], np.asarray(scores_y)[None, :, :]
+    per_column = (x > y).mean(axis=(0, 1)) + 0.5 * (x == y).mean(axis=(0, 1))
+    return float(per_column.mean())
+
+
 def improvement_probabilities(
     reference: np.ndarray, others: Mapping[str, np.ndarray], reps: int = DEFAULT_REPS, seed: int = 0
 ) -> dict[str, tuple[float, float, float]]:
@@ -92,5 +103,5 @@ def improvement_probabilities(
     if not pairs:
         return {}
     with _seeded(seed):
-        point, interval = library.get_interval_estimates(pairs, metrics.probability_of_improvement, reps=reps)
+        point, interval = library.get_interval_estimates(pairs, probability_of_improvement, reps=reps)
     return {k: (float(point[k]), float(np.ravel(interval[k])[0]), float(np.ravel(interval[k])[1])) for k in pairs}

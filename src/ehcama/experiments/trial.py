@@ -119,14 +119,14 @@ def execute_trial(spec: TrialSpec, trial_dir: Path, threads: int = 0, wait: floa
     after, so that a trial run in the caller's process leaves its numerics unchanged. The trial
     directory's lock is held throughout (see :func:`trial_lock`; ``wait`` seconds to get it), and
     the run's own lock while it trains, both in the process that runs the trial."""
-    previous = torch.get_num_threads()
-    if threads:
-        torch.set_num_threads(threads)
     trial_dir = Path(trial_dir)
     try:
         trial_dir.mkdir(parents=True, exist_ok=True)
     except OSError as exc:
         raise ValueError(f"cannot write the trial directory {trial_dir}: {exc.strerror}") from None
+    previous = torch.get_num_threads()
+    if threads:
+        torch.set_num_threads(threads)
     try:
         with trial_lock(trial_dir, wait):
             return _execute(spec, trial_dir)
@@ -166,7 +166,10 @@ def _execute(spec: TrialSpec, trial_dir: Path) -> dict[str, Any]:
             atomic_write_json(path, ev)
         rows.append({"method": spec.method, "trained_uavs": spec.uavs, "eval_uavs": uavs, "seed": spec.seed,
                      **{m: ev[m] for m in METRICS}, "train_episodes": trained["train_episodes"],
-                     "train_wall_s": trained["train_wall_s"], "eval_episodes": episodes, "eval_wall_s": ev["wall_s"]})  # fmt: skip
+                     "train_wall_s": trained["train_wall_s"], "eval_episodes": episodes, "eval_wall_s": ev["wall_s"],
+                     # the per-episode values travel with the result, so that a driver without the trial
+                     # directory (a cluster without shared storage) still has them
+                     **({"per_episode": ev["per_episode"]} if "per_episode" in ev else {})})  # fmt: skip
     previous = read_result(trial_dir)
     if previous is not None:  # keep the evaluations an earlier experiment asked this trial for
         rows = merge_rows(previous["rows"], rows)
