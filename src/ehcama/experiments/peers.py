@@ -119,8 +119,10 @@ def _experiment(peer: str, cfg: TrainConfig, frames: int, save_folder: Path) -> 
     task = ReconTask.RECON.get_task(config=cfg.env.to_dict())  # type: ignore[attr-defined]
     experiment = Experiment(task=task, algorithm_config=algo, model_config=model, critic_model_config=critic,
                             seed=cfg.seed, config=exp_cfg)  # fmt: skip
+    # the save folder is a temporary directory, removed after training: not recorded
+    recorded = {**asdict(exp_cfg), "save_folder": None}
     return experiment, {"algorithm": asdict(algo), "model": asdict(model), "critic_model": asdict(critic),
-                        "experiment": asdict(exp_cfg)}  # fmt: skip
+                        "experiment": recorded}  # fmt: skip
 
 
 def _jsonable(obj: Any) -> Any:
