@@ -18,11 +18,11 @@ from dataclasses import asdict, dataclass, field, fields, replace
 from typing import Any, Literal
 
 from ehcama.envs.config import ReconConfig
+from ehcama.nn.heads import LogStdBound
 
 Preset = Literal["paper", "quick", "smoke"]
 PRESETS: tuple[str, ...] = ("paper", "quick", "smoke")
 HiddenDtype = Literal["float16", "bfloat16", "float32"]
-LogStdBound = Literal["clamp", "tanh"]
 
 
 @dataclass(frozen=True)
