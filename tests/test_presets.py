@@ -31,7 +31,7 @@ def test_paper_preset_is_the_paper_to_the_letter():
     }
 
 
-@pytest.mark.parametrize("name", ["quick", "smoke"])
+@pytest.mark.parametrize("name", ["quick", "converged", "smoke"])
 def test_the_other_presets_depart_only_where_the_readme_says(name):
     cfg, paper = preset(name), preset("paper")
     differ = {f.name for f in fields(TrainConfig) if getattr(cfg, f.name) != getattr(paper, f.name)}
@@ -75,3 +75,41 @@ def test_a_shorter_run_shortens_the_presets_intervals_not_the_users(capsys):
     assert json.loads(capsys.readouterr().out)["eval_every"] == 160  # given: left to the check, which refuses it
     assert main(["train", "--episodes", "100", "--set", "eval_every=160", "--no-progress"]) == 2
     assert "TrainConfig.eval_every (160) is longer than the run" in capsys.readouterr().err
+
+
+def test_converged_is_quick_trained_longer():
+    from ehcama.config import CONVERGED_EPISODES
+
+    quick, converged = preset("quick"), preset("converged")
+    differ = {f.name for f in fields(TrainConfig) if getattr(quick, f.name) != getattr(converged, f.name)}
+    assert differ == {"episodes", "preset"}
+    assert converged.episodes == CONVERGED_EPISODES > quick.episodes
+
+
+def test_converged_grid_is_the_one_the_readme_answers_from():
+    from collections import Counter
+
+    from ehcama.experiments.peers import PEERS
+
+    scal = make_plan("scalability", "converged")
+    cells = Counter((t.method, t.uavs) for t in scal.trials)
+    for method in ("ehcama", "dhcama", "ddpg", "sac", "hama", "maddpg"):
+        assert cells[method, 20] == 5
+    for peer in PEERS:
+        assert cells[peer, 20] == 3
+    assert {m for m, n in cells if n == 50} == {"ehcama", "dhcama", "hama", "sac"}
+    assert all(cells[m, 50] == 3 for m in ("ehcama", "dhcama", "hama", "sac"))
+    assert not any(n in (10, 30) for _, n in cells)  # evaluated there by transfer, never trained
+    assert all(t.config["episodes"] == preset("converged").episodes and t.eval_episodes == (100,) for t in scal.trials)
+    ablation = make_plan("ablation", "converged")
+    assert Counter(t.method for t in ablation.trials) == {m: 5 for m in ("ehcama", "dhcama", "variant-a", "variant-b")}
+    transfer = make_plan("transfer", "converged")
+    moved = [t for t in transfer.trials if t.uavs == 20]
+    assert {t.evals for t in moved} == {(10, 20, 30, 50, 100, 200, 500, 1000)}
+    assert {t.uavs for t in transfer.trials} == {20, 50}
+    # the three experiments share their runs: the same N = 20 EHCAMA trials
+    keys = lambda plan: {t.key for t in plan.trials if (t.method, t.uavs) == ("ehcama", 20)}  # noqa: E731
+    assert keys(scal) == keys(ablation) == keys(transfer) and len(keys(scal)) == 5
+    # a piece of the grid (as the README runs it) is the same trials
+    piece = make_plan("scalability", "converged", methods=("ehcama",), uavs=(50,))
+    assert [t.key for t in piece.trials] == [t.key for t in scal.trials if (t.method, t.uavs) == ("ehcama", 50)]

@@ -225,7 +225,7 @@ def _read_config_file(path: Path) -> dict[str, Any]:
 @app.command()
 @click.option("--method", default="ehcama", show_default=True, help="Method name (`ehcama methods` lists them).")
 @click.option("--uavs", default=20, show_default=True, help="Number of UAVs N.")
-@click.option("--preset", "preset_name", default="quick", show_default=True, help="paper, quick or smoke.")
+@click.option("--preset", "preset_name", default="quick", show_default=True, help="paper, quick, converged or smoke.")
 @click.option("--seed", default=0, show_default=True, help="Seed of the run.")
 @click.option("--out", default=None, type=click.Path(path_type=Path), help="Run directory (default: a new one under runs/).")
 @click.option("--device", default=None, help="auto, cpu, cuda or cuda:K (default: the preset's, auto).")
@@ -299,7 +299,7 @@ def _int_list(option: str, text: str | None) -> tuple[int, ...] | None:
 
 @app.command()
 @click.argument("experiment", metavar="scalability|transfer|ablation")
-@click.option("--preset", "preset_name", default="quick", show_default=True, help="paper, quick or smoke.")
+@click.option("--preset", "preset_name", default="quick", show_default=True, help="paper, quick, converged or smoke.")
 @click.option("--out", default=None, type=click.Path(path_type=Path),
               help="Experiment directory (default: results/PRESET; experiments into the same one share training runs).")
 @click.option("--methods", default=None, help="Comma-separated methods (default: the paper's for this experiment).")
@@ -356,6 +356,35 @@ def plot(directory: Path) -> None:
         _fail(f"{directory} holds no experiment results (scalability.csv, transfer.csv or ablation_curves.csv)")
     for path in drawn:
         click.echo(f"wrote {path}")
+
+
+@app.command()
+@click.argument("paths", nargs=-1, required=True, type=click.Path(path_type=Path))
+@click.option("--out", default=None, type=click.Path(path_type=Path),
+              help="Write OUT.md (the table) and OUT.png (the curves) besides printing the table.")
+@click.option("--tolerance", default=None, type=float, help="Spread allowed, as a fraction of heuristic minus random return (default 0.05).")
+@click.option("--window", default=None, type=int, help="Evaluations the spread is taken over (default 3).")
+def curves(paths: tuple[Path, ...], out: Path | None, tolerance: float | None, window: int | None) -> None:
+    """Where the learning curves of runs level off (run, trial or experiment directories)."""
+    from ehcama.experiments import levelling
+    from ehcama.io import atomic_write_text
+
+    tolerance = levelling.LEVEL_TOLERANCE if tolerance is None else tolerance
+    window = levelling.LEVEL_WINDOW if window is None else window
+    if not tolerance > 0:
+        _fail(f"--tolerance must be a number > 0, got {tolerance!r}")
+    _positive("--window", window)
+    missing = [str(p) for p in paths if not p.is_dir()]
+    if missing:
+        _fail(f"not a directory: {', '.join(missing)}")
+    rows, refs = levelling.read_curves(list(paths))
+    summary = levelling.summarize(rows, refs, tolerance, window)
+    table = levelling.markdown(summary, refs, tolerance, window)
+    click.echo(table)
+    if out is not None:
+        atomic_write_text(out.with_suffix(".md"), table)
+        levelling.figure(rows, summary, refs, out.with_suffix(".png"))
+        click.echo(f"wrote {out.with_suffix('.md')} and {out.with_suffix('.png')}")
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -7,6 +7,9 @@ the same configuration to a budget:
   50K-timeslot replay, absolute local states, exact hidden states); GPU or cluster.
 - ``quick``: fits a 2-core CPU (EHCAMA at 20 UAVs in at most 15 minutes) and learns the task;
   besides the budget it departs from the paper in relative positions and float16 hidden states.
+- ``converged``: ``quick`` trained until the learning curves level off (``CONVERGED_EPISODES``,
+  chosen from measured curves: ``docs/converged-budget.md``); about half an hour per EHCAMA run
+  at N = 20 on one core.
 - ``smoke``: seconds, for tests; it exercises every code path, it does not learn much.
 """
 
@@ -20,8 +23,12 @@ from typing import Any, Literal
 from ehcama.envs.config import ReconConfig
 from ehcama.nn.heads import LogStdBound
 
-Preset = Literal["paper", "quick", "smoke"]
-PRESETS: tuple[str, ...] = ("paper", "quick", "smoke")
+Preset = Literal["paper", "quick", "converged", "smoke"]
+PRESETS: tuple[str, ...] = ("paper", "quick", "converged", "smoke")
+
+CONVERGED_EPISODES = 1_600
+"""The training budget of ``converged``: where the learning curves of EHCAMA, SAC and DHCAMA at
+N = 20 level off (``docs/converged-budget.md`` gives the curves and the criterion)."""
 HiddenDtype = Literal["float16", "bfloat16", "float32"]
 
 
@@ -190,10 +197,11 @@ def preset(name: str, method: str = "ehcama", num_uavs: int = 20, seed: int = 0)
     # README's departures table): relative positions in the HGAT encoders, float16 hidden
     # states, a smooth bound on log sigma.
     base = replace(base, relative_positions=True, hidden_dtype="float16", log_std_bound="tanh")
-    if name == "quick":
+    if name in ("quick", "converged"):
         # The paper's learning hyper-parameters (lr, gamma, tau, alpha 2.5, minibatch 128,
-        # 4 updates per 100 timeslots, 50K replay) on a budget: d = 64 and 640 episodes.
-        return replace(
+        # 4 updates per 100 timeslots, 50K replay) on a budget: d = 64 and 640 episodes
+        # (`converged`: until the learning curves level off, the same configuration otherwise).
+        quick = replace(
             base,
             episodes=640,
             num_envs=16,
@@ -204,6 +212,7 @@ def preset(name: str, method: str = "ehcama", num_uavs: int = 20, seed: int = 0)
             final_eval_episodes=100,
             checkpoint_every=160,
         )
+        return quick if name == "quick" else replace(quick, episodes=CONVERGED_EPISODES)
     return replace(
         base,
         env=replace(env, horizon=25),

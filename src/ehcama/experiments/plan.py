@@ -18,6 +18,12 @@ that the whole scalability grid fits a 2-core CPU):
   DHCAMA's swarm gathers, so its graphs at 1000 UAVs are near complete and an episode costs
   about two minutes); in transfer, the reference runs trained at each other N use the first seed only
   (the transferred policies use both), so that transfer alone fits its time.
+- ``converged``: the ``converged`` training preset (``quick`` trained until the learning curves
+  level off; ``docs/converged-budget.md``), 100 evaluation episodes per point (4 at the large
+  teams). Only N = 20 has every method, 5 seeds (the peers 3); N = 50 trains EHCAMA, DHCAMA, HAMA
+  and SAC with 3 seeds; transfer evaluates the N = 20 policies at 10 to 1000 UAVs, next to the
+  N = 50 ones trained there. Several hours of 2 cores: run it in pieces (``--methods``,
+  ``--seeds``, ``--uavs``) into one ``--out``; the whole plan then skips what is finished.
 - ``smoke``: the ``smoke`` training preset, N in {4, 6}, transfer to 12, one seed (two for the
   ablation band); seconds per trial, for tests.
 """
@@ -63,6 +69,20 @@ class Budget:
     native_seeds: int | None = None
     """transfer: how many of the seeds (the first ones) the runs trained at each other N use,
     the reference lines next to the transferred policies (None: all of them)."""
+    only: dict[int, tuple[str, ...]] = field(default_factory=dict)
+    """Team sizes at which only these methods are trained (an empty tuple: none; transfer still
+    evaluates there); a team size not named trains every method of the plan."""
+    seed_count: dict[int | str, int] = field(default_factory=dict)
+    """A team size or a method that uses only the first this many of the seeds."""
+    extra_methods: dict[str, tuple[str, ...]] = field(default_factory=dict)
+    """Methods an experiment runs besides its default ones (DEFAULT_METHODS)."""
+
+    def trains(self, method: str, uavs: int, seeds: tuple[int, ...]) -> tuple[int, ...]:
+        """The seeds of ``seeds`` that train ``method`` at ``uavs`` UAVs (none: not trained there)."""
+        if uavs in self.only and method not in self.only[uavs]:
+            return ()
+        count = min((self.seed_count[k] for k in (uavs, method) if k in self.seed_count), default=len(seeds))
+        return seeds[:count]
 
 
 BUDGETS: dict[str, Budget] = {
@@ -77,6 +97,14 @@ BUDGETS: dict[str, Budget] = {
         overrides={"episodes": 120, "warmup_timeslots": 1_000, "batch_size": 64, "eval_every": 20, "eval_episodes": 16,
                    "final_eval_episodes": 16, "checkpoint_every": 40, "gif": False},
         native_seeds=1,
+    ),
+    "converged": Budget(
+        seeds=(0, 1, 2, 3, 4), ablation_seeds=(0, 1, 2, 3, 4), uavs=(10, 20, 30, 50),
+        large=(100, 200, 500, 1000), transfer_from=20, eval_episodes=100, large_eval_episodes=4,
+        overrides={"eval_episodes": 16, "final_eval_episodes": 16, "gif": False},
+        only={10: (), 30: (), 50: ("ehcama", "dhcama", "hama", "sac")},
+        seed_count={50: 3, **{peer: 3 for peer in PEERS}},
+        extra_methods={"scalability": tuple(PEERS)},
     ),
     "smoke": Budget(
         seeds=(0,), ablation_seeds=(0, 1), uavs=(4, 6), large=(12,), transfer_from=4,
@@ -189,7 +217,7 @@ def make_plan(
     if experiment == "ablation" and uavs is not None:
         raise ValueError("ablation runs at one team size: give it with --transfer-from, not --uavs")
     budget = BUDGETS[preset_name]
-    methods = tuple(methods) if methods else DEFAULT_METHODS[experiment]
+    methods = tuple(methods) if methods else DEFAULT_METHODS[experiment] + budget.extra_methods.get(experiment, ())
     for m in methods:
         if m not in METHODS and not is_peer(m):
             raise ValueError(f"unknown method {m!r}; accepted: {', '.join(METHODS)} and the peers {', '.join(PEERS)}")
@@ -228,8 +256,8 @@ def make_plan(
                 targets = tuple(sorted({source, *uavs, *large}))
                 trials.append(spec(method, source, seed, targets))
                 if seed in native:
-                    trials += [spec(method, n, seed, (n,)) for n in uavs if n != source]
+                    trials += [spec(method, n, seed, (n,)) for n in uavs if n != source and seed in budget.trains(method, n, seeds)]
             else:
-                trials += [spec(method, n, seed, (n,)) for n in uavs]
+                trials += [spec(method, n, seed, (n,)) for n in uavs if seed in budget.trains(method, n, seeds)]
     return ExperimentPlan(experiment, preset_name, methods, uavs, large, seeds, source, tuple(trials))
 
