@@ -16,6 +16,8 @@ def test_a_curve_levels_off_where_its_last_evaluations_agree():
     assert levelled_at([0, 40, 80, 120, 160], 100.0) is None  # still rising
     # a plateau on the way up does not count: the curve must stay levelled to its end
     assert levelled_at([0, 50, 51, 50, 90, 130, 131, 130], 100.0) == 7
+    # nor a slow steady rise: every window of three is within 5, the band to the end is not
+    assert levelled_at([0, 40, 80, 100, 102, 104, 106, 108, 110], 100.0) == 8
     assert levelled_at([5, 6, 4], 100.0) == 2  # flat from the start (a method that never learns)
     assert levelled_at([5, 6], 100.0) is None  # fewer evaluations than the window
     with pytest.raises(ValueError, match="scale"):
@@ -27,6 +29,7 @@ def _run(root, method, seed, returns, every=100):
     run.mkdir(parents=True)
     (run / "config.json").write_text(json.dumps({"config": {"method": method, "seed": seed, "env": {"num_uavs": 20}}}))
     lines = ["episode,timeslot,mode,coverage,fairness,energy,cfe,return"]
+    (run / "metrics.csv").write_text("episode,wall\n" + "".join(f"{i * every},{i * 10.0}\n" for i in range(1, len(returns) + 1)))
     for i, r in enumerate(returns, 1):
         lines += [f"{i * every},0,mean,0,0,0,{r / 1000},{r}", f"{i * every},0,sample,0,0,0,0,-999"]
     (run / "eval.csv").write_text("\n".join(lines) + "\n")
@@ -44,10 +47,12 @@ def test_seed_means_over_runs_and_the_cli(tmp_path, capsys):
     assert by["ehcama"]["episodes"] == [100, 200, 300, 400, 500, 600]  # the episodes every seed reached
     assert by["ehcama"]["return"][3] == 298.0 and by["ehcama"]["levelled_at"] == 600  # spread 4 <= 0.05 * 200
     assert by["sac"]["levelled_at"] is None
+    assert by["ehcama"]["wall"][-1] == 60.0  # the training wall time at the evaluation, from metrics.csv
     out = tmp_path / "budget"
     assert main(["curves", str(tmp_path / "runs"), "--out", str(out)]) == 0
     text = capsys.readouterr().out
-    assert "| ehcama | 20 | 0,1 | 600 |" in text and "| sac | 20 | 0 | not within the curve |" in text
+    assert "| ehcama | 20 | 0,1 | 600 (its last evaluation: whether it stays level is not measured) | 100: 0, 200: 100" in text
+    assert "| sac | 20 | 0 | not within the curve |" in text
     assert out.with_suffix(".md").read_text() in text and out.with_suffix(".png").stat().st_size > 0
     assert main(["curves", str(tmp_path / "nothing")]) == 2
     assert "not a directory" in capsys.readouterr().err

@@ -3,13 +3,15 @@
 The curves are a run's periodic mean-action evaluations (``eval.csv``). Per method, the curve
 of the seed-mean return is *levelled off at episode k* when the seed-means of the last
 ``window`` evaluations up to k (k among them) lie within ``tolerance`` of the task's scale of
-each other: ``max - min <= tolerance * (heuristic return - random return)``, both reference
+each other and stay so to the end of the measured curve: ``max - min <= tolerance * (heuristic
+return - random return)`` over every evaluation from the first of the window on, both reference
 policies measured at the same N on the runs' final evaluation episodes (``eval.json``). The scale
 is the task's, not the curve's own level, so that a curve near zero return (a method still at
 its starting level) is judged by the same yardstick as one near the heuristic, as
 heuristic-normalised scores do (Agarwal et al. 2021 normalise by reference scores for the same
-reason). A method levelled at k is also required to stay levelled at every later evaluation
-up to the end of the measured curve, so that a plateau on the way up does not count.
+reason). Requiring the band to hold to the end keeps a plateau on the way up, and a slow steady
+rise, from counting; a curve levelled only at its last evaluation is reported as such, since
+whether it stays level is not measured.
 
 ``ehcama curves DIR ...`` prints the table and writes a Markdown file and a figure of it.
 """
@@ -45,17 +47,20 @@ def run_dirs(paths: list[Path]) -> list[Path]:
 
 
 def read_curves(paths: list[Path]) -> tuple[list[dict[str, Any]], dict[str, float]]:
-    """(curve rows {method, uavs, seed, episode, return, cfe}, mean return of the reference
+    """(curve rows {method, uavs, seed, episode, wall, return, cfe}, mean return of the reference
     policies "random" and "heuristic" over the runs that have a final evaluation)."""
     rows: list[dict[str, Any]] = []
     refs: dict[str, list[float]] = defaultdict(list)
     for run in run_dirs(paths):
         cfg = json.loads((run / "config.json").read_text())["config"]
+        walls = _walls(run)
         with open(run / "eval.csv", newline="") as handle:
             for r in csv.DictReader(handle):
                 if r["mode"] == "mean":
-                    rows.append({"method": cfg["method"], "uavs": cfg["env"]["num_uavs"], "seed": cfg["seed"],
-                                 "episode": int(float(r["episode"])), "return": float(r["return"]), "cfe": float(r["cfe"])})  # fmt: skip
+                    episode = int(float(r["episode"]))
+                    wall = max((w for e, w in walls if e <= episode), default=float("nan"))
+                    rows.append({"method": cfg["method"], "uavs": cfg["env"]["num_uavs"], "seed": cfg["seed"], "episode": episode,
+                                 "wall": wall, "return": float(r["return"]), "cfe": float(r["cfe"])})  # fmt: skip
         if (run / "eval.json").is_file():
             results = json.loads((run / "eval.json").read_text())["results"]
             for name in ("random", "heuristic"):
@@ -66,14 +71,26 @@ def read_curves(paths: list[Path]) -> tuple[list[dict[str, Any]], dict[str, floa
     return rows, {k: float(np.mean(v)) for k, v in refs.items()}
 
 
+def _walls(run: Path) -> list[tuple[int, float]]:
+    """(episode, training wall seconds so far) of a run's ``metrics.csv`` (empty without one)."""
+    if not (run / "metrics.csv").is_file():
+        return []
+    with open(run / "metrics.csv", newline="") as handle:
+        return [(int(float(r["episode"])), float(r["wall"])) for r in csv.DictReader(handle) if r.get("wall")]
+
+
 def levelled_at(values: list[float], scale: float, tolerance: float = LEVEL_TOLERANCE, window: int = LEVEL_WINDOW) -> int | None:
-    """Index of the first evaluation at which the curve ``values`` is levelled off and stays so
-    to its end (None: it never is)."""
+    """Index k of the first evaluation from which the curve ``values`` stays levelled off: every
+    evaluation from ``k - window + 1`` to the end of the curve within ``tolerance * scale`` of
+    each other (None: it never is). A band to the end, not a sliding window, so that a slow
+    steady rise (each window flat, the curve not) does not count as levelled."""
     if scale <= 0:
         raise ValueError(f"the scale of the levelling criterion must be > 0, got {scale:g}")
-    ok = [i >= window - 1 and max(values[i - window + 1 : i + 1]) - min(values[i - window + 1 : i + 1]) <= tolerance * scale
-          for i in range(len(values))]  # fmt: skip
-    return next((i for i in range(len(values)) if all(ok[i:])), None)
+    for k in range(window - 1, len(values)):
+        band = values[k - window + 1 :]
+        if max(band) - min(band) <= tolerance * scale:
+            return k
+    return None
 
 
 def summarize(rows: list[dict[str, Any]], refs: dict[str, float], tolerance: float = LEVEL_TOLERANCE,
@@ -91,8 +108,9 @@ def summarize(rows: list[dict[str, Any]], refs: dict[str, float], tolerance: flo
         common = sorted(set.intersection(*(set(c) for c in seeds.values())))
         ret = [float(np.mean([seeds[s][e]["return"] for s in seeds])) for e in common]
         cfe = [float(np.mean([seeds[s][e]["cfe"] for s in seeds])) for e in common]
+        wall = [float(np.mean([seeds[s][e]["wall"] for s in seeds])) for e in common]
         at = levelled_at(ret, scale, tolerance, window)
-        out.append({"method": method, "uavs": uavs, "seeds": sorted(seeds), "episodes": common, "return": ret, "cfe": cfe,
+        out.append({"method": method, "uavs": uavs, "seeds": sorted(seeds), "episodes": common, "return": ret, "cfe": cfe, "wall": wall,
                     "levelled_at": common[at] if at is not None else None, "scale": scale})  # fmt: skip
     return out
 
@@ -103,16 +121,24 @@ def markdown(summary: list[dict[str, Any]], refs: dict[str, float], tolerance: f
     lines = [
         f"Levelled off: the seed-mean return of the last {window} evaluations within {tolerance:g} x (heuristic - random) "
         f"= {tolerance:g} x ({refs['heuristic']:.1f} - {refs['random']:.1f}) = {tolerance * scale:.1f} of each other, "
-        "and so at every later evaluation.\n",
-        "| method | N | seeds | levelled off at (episodes) | seed-mean return at each evaluation | CFE at each evaluation |",
-        "|---|---:|---|---:|---|---|",
+        "together with every later evaluation (a band to the end of the curve).\n",
+        "| method | N | seeds | levelled off at (episodes) | seed-mean return at each evaluation (episodes: return) | CFE at each evaluation | training wall at the last (s) |",
+        "|---|---:|---|---:|---|---|---:|",
     ]
     for s in summary:
         pts = ", ".join(f"{e}: {v:.0f}" for e, v in zip(s["episodes"], s["return"], strict=True))
         cfes = ", ".join(f"{v:.3f}" for v in s["cfe"])
         lines.append(f"| {s['method']} | {s['uavs']} | {','.join(map(str, s['seeds']))} | "
-                     f"{s['levelled_at'] if s['levelled_at'] is not None else 'not within the curve'} | {pts} | {cfes} |")  # fmt: skip
+                     f"{_verdict(s)} | {pts} | {cfes} | {s['wall'][-1]:.0f} |")  # fmt: skip
     return "\n".join(lines) + "\n"
+
+
+def _verdict(s: dict[str, Any]) -> str:
+    if s["levelled_at"] is None:
+        return "not within the curve"
+    if s["levelled_at"] == s["episodes"][-1]:
+        return f"{s['levelled_at']} (its last evaluation: whether it stays level is not measured)"
+    return str(s["levelled_at"])
 
 
 def figure(rows: list[dict[str, Any]], summary: list[dict[str, Any]], refs: dict[str, float], out: Path) -> Path:
@@ -124,20 +150,25 @@ def figure(rows: list[dict[str, Any]], summary: list[dict[str, Any]], refs: dict
     from ehcama.experiments.figures import COLOURS
     from ehcama.plots import save_figure
 
-    fig, axes = plt.subplots(1, 2, figsize=(11, 4.5))
-    for ax, metric, label in ((axes[0], "return", "return (mean action)"), (axes[1], "cfe", "CFE (mean action)")):
+    fig, axes = plt.subplots(1, 3, figsize=(16, 4.5))
+    panels = ((axes[0], "episode", "return", "return (mean action)"), (axes[1], "episode", "cfe", "CFE (mean action)"),
+              (axes[2], "wall", "return", "return (mean action)"))  # fmt: skip
+    for ax, x, metric, label in panels:
         for s in summary:
             colour = COLOURS.get(s["method"])
             for seed in s["seeds"]:
-                mine = sorted((r["episode"], r[metric]) for r in rows if r["method"] == s["method"] and r["seed"] == seed and r["uavs"] == s["uavs"])
+                mine = sorted((r[x], r[metric]) for r in rows if r["method"] == s["method"] and r["seed"] == seed and r["uavs"] == s["uavs"])
                 ax.plot(*zip(*mine, strict=True), color=colour, alpha=0.25, lw=0.8)
-            ax.plot(s["episodes"], s[metric], color=colour, lw=2, marker=".", label=f"{s['method']} (N = {s['uavs']})")
-            if s["levelled_at"] is not None:
+            xs = s["episodes"] if x == "episode" else s["wall"]
+            ax.plot(xs, s[metric], color=colour, lw=2, marker=".", label=f"{s['method']} (N = {s['uavs']})")
+            if s["levelled_at"] is not None and x == "episode":
                 ax.axvline(s["levelled_at"], color=colour, ls=":", lw=1)
         if metric == "return":
             for name, ls in (("heuristic", "--"), ("random", "-.")):
                 ax.axhline(refs[name], color="0.4", ls=ls, lw=0.8, label=name)
-        ax.set_xlabel("training episodes")
+        ax.set_xlabel("training episodes" if x == "episode" else "training wall time (s, log scale; seed mean)")
+        if x == "wall":
+            ax.set_xscale("log")
         ax.set_ylabel(label)
         ax.grid(alpha=0.3)
     axes[0].legend(fontsize=7)
