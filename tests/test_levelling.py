@@ -27,7 +27,7 @@ def test_a_curve_levels_off_where_its_last_evaluations_agree():
 def _run(root, method, seed, returns, every=100):
     run = root / f"{method}-s{seed}"
     run.mkdir(parents=True)
-    (run / "config.json").write_text(json.dumps({"config": {"method": method, "seed": seed, "env": {"num_uavs": 20}}}))
+    (run / "config.json").write_text(json.dumps({"config": {"method": method, "seed": seed, "episodes": 600, "env": {"num_uavs": 20}}}))
     lines = ["episode,timeslot,mode,coverage,fairness,energy,cfe,return"]
     (run / "metrics.csv").write_text("episode,wall\n" + "".join(f"{i * every},{i * 10.0}\n" for i in range(1, len(returns) + 1)))
     for i, r in enumerate(returns, 1):
@@ -51,8 +51,8 @@ def test_seed_means_over_runs_and_the_cli(tmp_path, capsys):
     out = tmp_path / "budget"
     assert main(["curves", str(tmp_path / "runs"), "--out", str(out)]) == 0
     text = capsys.readouterr().out
-    assert "| ehcama | 20 | 0,1 | 600 (its last evaluation: whether it stays level is not measured) | 100: 0, 200: 100" in text
-    assert "| sac | 20 | 0 | not within the curve |" in text
+    assert "| ehcama | 20 | 600 | 0,1 | 600 (its last evaluation: whether it stays level is not measured) | 100: 0, 200: 100" in text
+    assert "| sac | 20 | 600 | 0 | not within the curve |" in text
     assert out.with_suffix(".md").read_text() in text and out.with_suffix(".png").stat().st_size > 0
     assert main(["curves", str(tmp_path / "nothing")]) == 2
     assert "not a directory" in capsys.readouterr().err

@@ -355,7 +355,7 @@ BAD_CLI = [
     (["train", "--uavs", "x"], "'x' is not a valid integer"),
     (["train", "--seed", "-1"], "--seed must be an integer >= 0"),
     (["train", "--episodes", "0"], "--episodes must be an integer >= 1"),
-    (["train", "--preset", "fast"], "--preset must be one of paper, quick, smoke"),
+    (["train", "--preset", "fast"], "--preset must be one of paper, quick, converged, smoke"),
     (["train", "--method", "ppo"], "method must be one of"),
     (["train", "--device", "gpu0"], "device must be 'auto', 'cpu', 'cuda' or 'cuda:K'"),
     (["train", "--set", "=3"], "--set expects KEY=VALUE"),

@@ -47,7 +47,8 @@ def run_dirs(paths: list[Path]) -> list[Path]:
 
 
 def read_curves(paths: list[Path]) -> tuple[list[dict[str, Any]], dict[str, float]]:
-    """(curve rows {method, uavs, seed, episode, wall, return, cfe}, mean return of the reference
+    """(curve rows {method, uavs, budget (the run's training episodes), seed, episode, wall,
+    return, cfe}, mean return of the reference
     policies "random" and "heuristic" over the runs that have a final evaluation)."""
     rows: list[dict[str, Any]] = []
     refs: dict[str, list[float]] = defaultdict(list)
@@ -59,7 +60,8 @@ def read_curves(paths: list[Path]) -> tuple[list[dict[str, Any]], dict[str, floa
                 if r["mode"] == "mean":
                     episode = int(float(r["episode"]))
                     wall = max((w for e, w in walls if e <= episode), default=float("nan"))
-                    rows.append({"method": cfg["method"], "uavs": cfg["env"]["num_uavs"], "seed": cfg["seed"], "episode": episode,
+                    rows.append({"method": cfg["method"], "uavs": cfg["env"]["num_uavs"], "budget": cfg["episodes"],
+                                 "seed": cfg["seed"], "episode": episode,
                                  "wall": wall, "return": float(r["return"]), "cfe": float(r["cfe"])})  # fmt: skip
         if (run / "eval.json").is_file():
             results = json.loads((run / "eval.json").read_text())["results"]
@@ -95,22 +97,22 @@ def levelled_at(values: list[float], scale: float, tolerance: float = LEVEL_TOLE
 
 def summarize(rows: list[dict[str, Any]], refs: dict[str, float], tolerance: float = LEVEL_TOLERANCE,
               window: int = LEVEL_WINDOW) -> list[dict[str, Any]]:  # fmt: skip
-    """Per (method, N): the seed-mean curve over the episodes every seed reached, and where it
-    levels off."""
+    """Per (method, N, training budget): the seed-mean curve over the episodes every seed reached,
+    and where it levels off."""
     if "random" not in refs or "heuristic" not in refs:
         raise ValueError("the levelling criterion needs the reference returns: no run has a final evaluation (eval.json)")
     scale = refs["heuristic"] - refs["random"]
-    groups: dict[tuple[str, int], dict[int, dict[int, dict[str, float]]]] = defaultdict(lambda: defaultdict(dict))
+    groups: dict[tuple[str, int, int], dict[int, dict[int, dict[str, float]]]] = defaultdict(lambda: defaultdict(dict))
     for r in rows:
-        groups[r["method"], int(r["uavs"])][int(r["seed"])][r["episode"]] = r
+        groups[r["method"], int(r["uavs"]), int(r["budget"])][int(r["seed"])][r["episode"]] = r
     out = []
-    for (method, uavs), seeds in groups.items():
+    for (method, uavs, budget), seeds in sorted(groups.items()):
         common = sorted(set.intersection(*(set(c) for c in seeds.values())))
         ret = [float(np.mean([seeds[s][e]["return"] for s in seeds])) for e in common]
         cfe = [float(np.mean([seeds[s][e]["cfe"] for s in seeds])) for e in common]
         wall = [float(np.mean([seeds[s][e]["wall"] for s in seeds])) for e in common]
         at = levelled_at(ret, scale, tolerance, window)
-        out.append({"method": method, "uavs": uavs, "seeds": sorted(seeds), "episodes": common, "return": ret, "cfe": cfe, "wall": wall,
+        out.append({"method": method, "uavs": uavs, "budget": budget, "seeds": sorted(seeds), "episodes": common, "return": ret, "cfe": cfe, "wall": wall,
                     "levelled_at": common[at] if at is not None else None, "scale": scale})  # fmt: skip
     return out
 
@@ -122,13 +124,13 @@ def markdown(summary: list[dict[str, Any]], refs: dict[str, float], tolerance: f
         f"Levelled off: the seed-mean return of the last {window} evaluations within {tolerance:g} x (heuristic - random) "
         f"= {tolerance:g} x ({refs['heuristic']:.1f} - {refs['random']:.1f}) = {tolerance * scale:.1f} of each other, "
         "together with every later evaluation (a band to the end of the curve).\n",
-        "| method | N | seeds | levelled off at (episodes) | seed-mean return at each evaluation (episodes: return) | CFE at each evaluation | training wall at the last (s) |",
-        "|---|---:|---|---:|---|---|---:|",
+        "| method | N | trained for (episodes) | seeds | levelled off at (episodes) | seed-mean return at each evaluation (episodes: return) | CFE at each evaluation | training wall at the last (s) |",
+        "|---|---:|---:|---|---:|---|---|---:|",
     ]
     for s in summary:
         pts = ", ".join(f"{e}: {v:.0f}" for e, v in zip(s["episodes"], s["return"], strict=True))
         cfes = ", ".join(f"{v:.3f}" for v in s["cfe"])
-        lines.append(f"| {s['method']} | {s['uavs']} | {','.join(map(str, s['seeds']))} | "
+        lines.append(f"| {s['method']} | {s['uavs']} | {s['budget']} | {','.join(map(str, s['seeds']))} | "
                      f"{_verdict(s)} | {pts} | {cfes} | {s['wall'][-1]:.0f} |")  # fmt: skip
     return "\n".join(lines) + "\n"
 
@@ -157,10 +159,10 @@ def figure(rows: list[dict[str, Any]], summary: list[dict[str, Any]], refs: dict
         for s in summary:
             colour = COLOURS.get(s["method"])
             for seed in s["seeds"]:
-                mine = sorted((r[x], r[metric]) for r in rows if r["method"] == s["method"] and r["seed"] == seed and r["uavs"] == s["uavs"])
+                mine = sorted((r[x], r[metric]) for r in rows if (r["method"], r["uavs"], r["budget"], r["seed"]) == (s["method"], s["uavs"], s["budget"], seed))
                 ax.plot(*zip(*mine, strict=True), color=colour, alpha=0.25, lw=0.8)
             xs = s["episodes"] if x == "episode" else s["wall"]
-            ax.plot(xs, s[metric], color=colour, lw=2, marker=".", label=f"{s['method']} (N = {s['uavs']})")
+            ax.plot(xs, s[metric], color=colour, lw=2, marker=".", label=f"{s['method']} (N = {s['uavs']}, {s['budget']} episodes)", ls="-" if s["budget"] == min(b["budget"] for b in summary) else "--")
             if s["levelled_at"] is not None and x == "episode":
                 ax.axvline(s["levelled_at"], color=colour, ls=":", lw=1)
         if metric == "return":
