@@ -48,6 +48,7 @@ from ehcama.evaluation import METRICS, run_episodes
 from ehcama.io import atomic_write_json, atomic_write_text, load_checkpoint, save_checkpoint
 from ehcama.locks import DirectoryLock
 from ehcama.rollout import Rollout, RolloutBatch
+from ehcama.nn.per_agent import PerAgentParams, clip_grad_norm_per_agent_
 from ehcama.stats import summarize
 
 log = logging.getLogger("ehcama.train")
@@ -194,11 +195,15 @@ class Trainer:
 
     def clip_gradients(self) -> None:
         """Clip each of the learner's clip units (:meth:`Learner.clip_units`: every twin critic
-        on its own, the actor, the temperature) to the global norm ``grad_clip``."""
+        on its own, the actor, the temperature; MADDPG: every UAV's network on its own) to the global norm
+        ``grad_clip``."""
         if self.cfg.grad_clip > 0:
             for units in self.clip_units.values():
                 for params in units:
-                    torch.nn.utils.clip_grad_norm_(params, self.cfg.grad_clip)
+                    if isinstance(params, PerAgentParams):  # N networks in one tensor (MADDPG): each its own norm
+                        clip_grad_norm_per_agent_(params, self.cfg.grad_clip)
+                    else:
+                        torch.nn.utils.clip_grad_norm_(params, self.cfg.grad_clip)
 
     # ------------------------------------------------------------------ collection
     def start_collection(self) -> None:

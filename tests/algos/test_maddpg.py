@@ -210,3 +210,29 @@ def test_smoke_train_then_evaluate_only_at_the_trained_team_size(tmp_path, capsy
     err = captured.err.strip().splitlines()
     assert len(err) == 1 and err[0].startswith("ehcama: error: maddpg has one network per UAV"), err
     assert f"trained {n} UAVs" in err[0] and "--uavs 7" in err[0]
+
+
+def test_every_uavs_networks_are_clipped_by_their_own_norm(tmp_path):
+    """MADDPG's N networks share tensors (one row per UAV), not a gradient norm: one UAV's large
+    gradient must not shrink another UAV's step, and clipping one UAV matches torch's clipping of
+    that UAV's network alone."""
+    from ehcama.train import Trainer
+
+    cfg = replace(preset("smoke", method="maddpg", num_uavs=4), device="cpu", grad_clip=1.0)
+    trainer = Trainer(cfg, tmp_path / "run", progress=False)
+    for module in (trainer.learner.actor, trainer.learner.critics):
+        for p in module.parameters():
+            p.grad = torch.full_like(p, 1e-3)
+            p.grad[0] = 100.0  # UAV 0 alone has a large gradient
+    small = [p.grad[1:].clone() for p in trainer.learner.critics.parameters()]
+    uav0 = [torch.nn.Parameter(p[0].detach().clone()) for p in trainer.learner.actor.parameters()]
+    for q, p in zip(uav0, trainer.learner.actor.parameters(), strict=True):
+        q.grad = p.grad[0].clone()
+    torch.nn.utils.clip_grad_norm_(uav0, 1.0)  # UAV 0's actor as a network of its own
+    trainer.clip_gradients()
+    for p, g in zip(trainer.learner.critics.parameters(), small, strict=True):
+        assert torch.equal(p.grad[1:], g)  # the other UAVs' steps are untouched
+    for q, p in zip(uav0, trainer.learner.actor.parameters(), strict=True):
+        torch.testing.assert_close(p.grad[0], q.grad)
+    norm = torch.linalg.vector_norm(torch.cat([p.grad[0].flatten() for p in trainer.learner.critics.parameters()]))
+    assert float(norm) == pytest.approx(1.0, rel=1e-4)

@@ -13,6 +13,8 @@ in one batched product). The learning is :class:`DeterministicLearner`'s, unchan
   actions from the replay and UAV i's from its current actor (:func:`policy_joint_actions`),
   the critics frozen.
 - Exploration: Gaussian noise, as DDPG.
+- Gradient clipping: each UAV's actor and each UAV's critic by its own gradient norm
+  (:func:`~ehcama.nn.per_agent.clip_grad_norm_per_agent_`), as N separate networks would be.
 
 The networks exist for exactly the N UAVs of ``cfg.env.num_uavs``; they do not transfer.
 """
@@ -20,12 +22,13 @@ The networks exist for exactly the N UAVs of ``cfg.env.num_uavs``; they do not t
 from __future__ import annotations
 
 import torch
-from torch import Tensor
+from torch import Tensor, nn
 
 from ehcama.algos.ddpg import DeterministicLearner
 from ehcama.algos.registry import MethodSpec
 from ehcama.buffer import ReplayBatch
 from ehcama.config import TrainConfig
+from ehcama.nn.per_agent import PerAgentParams
 
 
 def policy_joint_actions(replay_action: Tensor, policy_action: Tensor) -> Tensor:
@@ -59,6 +62,13 @@ class MADDPGLearner(DeterministicLearner):
                 "without recurrence"
             )
         super().__init__(spec, cfg, flat_dim)
+
+    def clip_units(self) -> dict[str, list[list[nn.Parameter]]]:
+        """Every UAV's actor and every UAV's critic on its own: the N networks of a group are
+        rows of the same tensors (:class:`~ehcama.nn.per_agent.PerAgentParams`)."""
+        n = self.cfg.env.num_uavs
+        return {"actor": [PerAgentParams(self.actor.parameters(), n)],
+                "critic": [PerAgentParams(critic.parameters(), n) for critic in self.critics]}  # fmt: skip
 
     def policy_q(self, batch: ReplayBatch, action: Tensor, features: list[Tensor]) -> Tensor:
         """``Q_i(o, a_1, .., mu_i(o_i), .., a_N)`` for every UAV i, ``(b, N)``, critics frozen."""

@@ -9,6 +9,7 @@ and a forward pass costs one ``baddbmm`` per layer instead of N small matmuls.
 from __future__ import annotations
 
 import math
+from collections.abc import Iterable
 
 import torch
 from torch import Tensor, nn
@@ -64,6 +65,34 @@ class PerAgentLinear(nn.Module):
 
     def extra_repr(self) -> str:
         return f"num_agents={self.num_agents}, in_features={self.in_features}, out_features={self.out_features}"
+
+
+class PerAgentParams(list):
+    """Parameters of per-agent layers (leading axis: the agent), clipped per agent: N
+    independent networks kept in one tensor must not share one gradient norm, or one agent's
+    large gradient would shrink every other agent's step."""
+
+    def __init__(self, params: Iterable[nn.Parameter], num_agents: int) -> None:
+        super().__init__(params)
+        wrong = [tuple(p.shape) for p in self if p.dim() < 1 or p.shape[0] != num_agents]
+        if wrong:
+            raise ValueError(f"PerAgentParams: every parameter needs a leading axis of {num_agents} agents, got {wrong}")
+        self.num_agents = num_agents
+
+
+@torch.no_grad()
+def clip_grad_norm_per_agent_(params: PerAgentParams, max_norm: float) -> Tensor:
+    """``torch.nn.utils.clip_grad_norm_`` for each agent on its own: agent i's gradients (row i
+    of every parameter) are scaled by ``min(1, max_norm / (||g_i|| + 1e-6))``, ``||g_i||`` the
+    2-norm of all of agent i's gradients together. Returns the ``(N,)`` norms before clipping."""
+    grads = [p.grad for p in params if p.grad is not None]
+    if not grads:
+        return torch.zeros(params.num_agents)
+    norms = torch.stack([g.reshape(params.num_agents, -1).square().sum(1) for g in grads]).sum(0).sqrt()
+    coef = (max_norm / (norms + 1e-6)).clamp(max=1.0)
+    for g in grads:
+        g.mul_(coef.view(-1, *([1] * (g.dim() - 1))).to(g.dtype))
+    return norms
 
 
 def linear(in_dim: int, out_dim: int, num_agents: int | None = None) -> nn.Module:
