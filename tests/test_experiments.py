@@ -147,6 +147,20 @@ def test_result_files_hold_the_few_seed_statistics_of_every_episode(tmp_path):
     assert ehcama.rstrip().endswith("|  |  |")  # no probability of EHCAMA against itself
     marl = json.loads((tmp_path / "marl_eval.json").read_text())
     assert marl["ehcama"]["recon_n4"]["sac"]["seed_0"]["absolute_metrics"]["cfe"] in per_episode
+    # the reference policies on the trials' own episodes, beside the methods and against EHCAMA
+    from ehcama.envs.policies import make_policy
+    from ehcama.evaluation import run_episodes
+    from ehcama.train import EVAL_SEED_OFFSET
+
+    spec = plan.trials[1]
+    direct = run_episodes(make_policy("heuristic", seed=spec.seed), spec.train_config().env, spec.eval_episodes[0],
+                          seed=spec.seed + EVAL_SEED_OFFSET)  # fmt: skip
+    kept = json.loads(next(tmp_path.glob(f"references/heuristic-n4-s{spec.seed}-e*.json")).read_text())
+    assert kept["per_episode"]["cfe"] == pytest.approx(direct["cfe"].tolist())
+    heuristic = next(line for line in md.splitlines() if line.startswith("| heuristic (reference) | 4 | 4 | 2 x "))
+    assert 0.0 <= float(heuristic.strip("|").split("|")[6].split()[0]) <= 1.0  # P(EHCAMA > heuristic)
+    assert "| random (reference) | 4 | 4 | 2 |" in md
+    assert "reference" not in (tmp_path / "scalability.csv").read_text()  # the CSV holds trained methods only
 
 
 # ---------------------------------------------------------------- the real Ray path, the CLI and the figures

@@ -2,7 +2,9 @@
 
 ``<experiment>.csv``   tidy rows: method, trained N, evaluated N, seed, the five metrics,
                        training episodes and wall time, evaluation episodes and wall time
-``<experiment>.md``    means over seeds with 95% bootstrap intervals, and CFE as a method x N table (scalability, transfer)
+``<experiment>.md``    means over seeds with 95% bootstrap intervals, and CFE as a method x N table (scalability, transfer);
+                       the reference policies (random, heuristic) on the same episodes beside them
+                       (:mod:`.references`)
 ``ablation_curves.csv``(ablation only) CFE and the other metrics of the periodic evaluations
                        against training episodes, per method and seed
 ``marl_eval.json``     every evaluation in marl-eval's format (environment -> task -> algorithm
@@ -26,6 +28,7 @@ import numpy as np
 from ehcama.evaluation import METRICS
 from ehcama.experiments.peers import is_peer
 from ehcama.experiments.plan import ExperimentPlan
+from ehcama.experiments.references import reference_rows
 from ehcama.experiments.runner import trial_dir
 from ehcama.experiments.trial import CURVE_FIELDS, ROW_FIELDS, is_finished, read_result
 from ehcama.io import atomic_write_text
@@ -149,7 +152,9 @@ def write_results(plan: ExperimentPlan, out: Path) -> dict[str, Any]:
         paths["curves"] = out / "ablation_curves.csv"
         write_result_file(paths["curves"], _csv(curves, CURVE_FIELDS))
     values = per_episode_values(rows)
-    text = markdown(plan, rows, curves if plan.experiment == "ablation" else []) + rliable_tables(plan, values)
+    # the reference policies on the same episodes, in the tables only (they have no training run)
+    refs = reference_rows(plan, rows, out)
+    text = markdown(plan, rows + refs, curves if plan.experiment == "ablation" else []) + rliable_tables(plan, {**values, **per_episode_values(refs)})
     write_result_file(paths["md"], text)
     paths["marl_eval"] = out / "marl_eval.json"
     write_result_file(paths["marl_eval"], json.dumps(marl_eval(plan, rows, values), indent=2, sort_keys=True) + "\n")
