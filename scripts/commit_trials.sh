@@ -1,27 +1,31 @@
 #!/usr/bin/env bash
 # Commit the small result files of every finished trial of an experiment directory inside the
 # repository (a trial is finished once its result.json exists; its checkpoints, TensorBoard
-# logs and Ray's files are ignored by .gitignore), one commit per call, so that a grid that runs
-# for hours loses at most its trials in flight. Usage: scripts/commit_trials.sh DIR [--loop SECONDS]
+# logs and Ray's files are ignored by .gitignore), with the experiment's result files and the
+# reference policies' evaluations, so that a grid that runs for hours loses at most its trials
+# in flight. Usage: scripts/commit_trials.sh DIR [--loop SECONDS]
 set -uo pipefail  # no -e: one failed git call (a busy index) must not end the loop
-dir=${1:?usage: scripts/commit_trials.sh DIR [--loop SECONDS]}
+usage="usage: scripts/commit_trials.sh DIR [--loop SECONDS]"
+[[ $# -eq 1 || ($# -eq 3 && $2 == --loop) ]] || { echo "$usage" >&2; exit 2; }
 every=${3:-0}
-[[ ${2:-} == --loop ]] || every=0
-cd "$(git -C "$(dirname "$0")" rev-parse --show-toplevel)"
+[[ $every =~ ^[0-9]+$ ]] || { echo "--loop takes a whole number of seconds, got '$every'" >&2; exit 2; }
+[[ -d $1 ]] || { echo "DIR must be an experiment directory, got '$1'" >&2; exit 2; }
+dir=$(realpath "$1")
+cd "$(git -C "$(dirname "$0")" rev-parse --show-toplevel)" || exit 2
+shopt -s nullglob
 while true; do
-  added=()
+  added=() paths=()
   for result in "$dir"/trials/*/result.json; do
-    [[ -f $result ]] || continue
     trial=$(dirname "$result")
     if [[ -n $(git status --porcelain -- "$trial") ]]; then
-      git add -- "$trial"
-      added+=("$(basename "$trial")")
+      added+=("$(basename "$trial")") paths+=("$trial")
     fi
   done
   if ((${#added[@]})); then
-    git add -- "$dir"/*.csv "$dir"/*.md "$dir"/*.json "$dir"/*.png 2>/dev/null || true
-    git commit -q -m "$(basename "$dir") grid: finished trials ${added[*]}" -- "$dir"
-    echo "committed ${added[*]}"
+    paths+=("$dir"/*.csv "$dir"/*.md "$dir"/*.json "$dir"/*.png "$dir"/references)
+    # exactly these paths: a trial still running (no result.json yet) is never committed
+    git add -- "${paths[@]}" && git commit -q -m "$(basename "$dir") grid: finished trials ${added[*]}" -- "${paths[@]}" \
+      && echo "committed ${added[*]}"
   fi
   ((every > 0)) || break
   sleep "$every"

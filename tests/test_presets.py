@@ -113,3 +113,25 @@ def test_converged_grid_is_the_one_the_readme_answers_from():
     # a piece of the grid (as the README runs it) is the same trials
     piece = make_plan("scalability", "converged", methods=("ehcama",), uavs=(50,))
     assert [t.key for t in piece.trials] == [t.key for t in scal.trials if (t.method, t.uavs) == ("ehcama", 50)]
+
+
+@pytest.mark.parametrize(
+    ("kwargs", "message"),
+    [
+        ({"experiment": "scalability", "uavs": (10,)}, "does not train ehcama at N = 10, "),
+        ({"experiment": "scalability", "uavs": (50,), "methods": ("ddpg",)}, "does not train ddpg at N = 50 (at N = 50 it trains ehcama, dhcama, hama, sac)"),
+        ({"experiment": "scalability", "uavs": (50,), "seeds": (3, 4)}, "does not train ehcama at N = 50"),
+        ({"experiment": "ablation", "transfer_from": 50}, "does not train variant-a at N = 50, variant-b at N = 50"),
+    ],
+)
+def test_what_the_converged_budget_does_not_train_is_refused_not_dropped(kwargs, message):
+    with pytest.raises(ValueError, match=message.replace("(", r"\(").replace(")", r"\)")):
+        make_plan(preset_name="converged", **kwargs)
+
+
+def test_a_seed_count_keeps_the_budgets_first_seeds_whatever_seeds_are_given():
+    whole = {t.key for t in make_plan("scalability", "converged").trials}
+    piece = make_plan("scalability", "converged", seeds=(2, 3, 4))
+    assert {(t.method, t.seed) for t in piece.trials if t.uavs == 50} == {(m, 2) for m in ("ehcama", "dhcama", "hama", "sac")}
+    assert {t.seed for t in piece.trials if t.method == "benchmarl-mappo"} == {2}
+    assert {t.key for t in piece.trials} <= whole  # a piece never trains outside the grid

@@ -7,7 +7,11 @@ import numpy as np
 import pytest
 from scipy import stats
 
-from ehcama.experiments.rlstats import improvement_probabilities, iqm_intervals, probability_of_improvement
+from ehcama.experiments.rlstats import (
+    improvement_probabilities,
+    iqm_intervals,
+    probability_of_improvement,
+)
 
 
 def test_iqm_is_the_mean_of_the_middle_half_over_seeds_and_episodes():

@@ -47,8 +47,8 @@ from ehcama.errors import NonFiniteError
 from ehcama.evaluation import METRICS, run_episodes
 from ehcama.io import atomic_write_json, atomic_write_text, load_checkpoint, save_checkpoint
 from ehcama.locks import DirectoryLock
-from ehcama.rollout import Rollout, RolloutBatch
 from ehcama.nn.per_agent import PerAgentParams, clip_grad_norm_per_agent_
+from ehcama.rollout import Rollout, RolloutBatch
 from ehcama.stats import summarize
 
 log = logging.getLogger("ehcama.train")

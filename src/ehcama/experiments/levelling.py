@@ -10,8 +10,8 @@ is the task's, not the curve's own level, so that a curve near zero return (a me
 its starting level) is judged by the same yardstick as one near the heuristic, as
 heuristic-normalised scores do (Agarwal et al. 2021 normalise by reference scores for the same
 reason). Requiring the band to hold to the end keeps a plateau on the way up, and a slow steady
-rise, from counting; a curve levelled only at its last evaluation is reported as such, since
-whether it stays level is not measured.
+rise, from counting; requiring at least ``window`` evaluations from k on keeps the last few
+evaluations of a curve from being called level by chance (a level must be confirmed).
 
 ``ehcama curves DIR ...`` prints the table and writes a Markdown file and a figure of it.
 """
@@ -46,31 +46,55 @@ def run_dirs(paths: list[Path]) -> list[Path]:
     return found
 
 
-def read_curves(paths: list[Path]) -> tuple[list[dict[str, Any]], dict[str, float]]:
-    """(curve rows {method, uavs, budget (the run's training episodes), seed, episode, wall,
-    return, cfe}, mean return of the reference
-    policies "random" and "heuristic" over the runs that have a final evaluation)."""
+SETTINGS_IGNORED: tuple[str, ...] = ("seed", "episodes", "preset", "eval_every", "eval_episodes", "final_eval_episodes",
+                                     "checkpoint_every", "checkpoint_replay", "threads", "device", "gif")  # fmt: skip
+"""Config fields that do not make two runs different methods (a curve is grouped by the rest)."""
+
+
+def _flat(cfg: dict[str, Any]) -> dict[str, Any]:
+    out = {k: v for k, v in cfg.items() if k != "env" and k not in SETTINGS_IGNORED}
+    out.update({f"env.{k}": v for k, v in cfg.get("env", {}).items()})
+    return out
+
+
+def _load(run: Path) -> tuple[dict[str, Any], list[dict[str, str]], dict[str, Any] | None]:
+    """(config, eval.csv rows, eval.json results or None) of a run, or one line naming the file."""
+    path = run / "config.json"
+    try:
+        cfg = json.loads(path.read_text())["config"]
+        path = run / "eval.csv"
+        with open(path, newline="") as handle:
+            evals = [r for r in csv.DictReader(handle) if r["mode"] == "mean"]
+        path = run / "eval.json"
+        results = json.loads(path.read_text())["results"] if path.is_file() else None
+    except (OSError, ValueError, KeyError, TypeError) as exc:
+        raise ValueError(f"cannot read {path}: {type(exc).__name__}: {exc}") from None
+    return cfg, evals, results
+
+
+def read_curves(paths: list[Path]) -> tuple[list[dict[str, Any]], dict[int, dict[str, float]]]:
+    """(curve rows {method, uavs, budget (the run's training episodes), settings (the config
+    apart from seed, budget and bookkeeping, as JSON), seed, episode, wall, return, cfe}, per N
+    the mean return of the reference policies "random" and "heuristic" over the runs at that N
+    that have a final evaluation)."""
     rows: list[dict[str, Any]] = []
-    refs: dict[str, list[float]] = defaultdict(list)
+    refs: dict[int, dict[str, list[float]]] = defaultdict(lambda: defaultdict(list))
     for run in run_dirs(paths):
-        cfg = json.loads((run / "config.json").read_text())["config"]
+        cfg, evals, results = _load(run)
         walls = _walls(run)
-        with open(run / "eval.csv", newline="") as handle:
-            for r in csv.DictReader(handle):
-                if r["mode"] == "mean":
-                    episode = int(float(r["episode"]))
-                    wall = max((w for e, w in walls if e <= episode), default=float("nan"))
-                    rows.append({"method": cfg["method"], "uavs": cfg["env"]["num_uavs"], "budget": cfg["episodes"],
-                                 "seed": cfg["seed"], "episode": episode,
-                                 "wall": wall, "return": float(r["return"]), "cfe": float(r["cfe"])})  # fmt: skip
-        if (run / "eval.json").is_file():
-            results = json.loads((run / "eval.json").read_text())["results"]
-            for name in ("random", "heuristic"):
-                if name in results:
-                    refs[name].append(float(results[name]["return"]["mean"]))
+        n, settings = int(cfg["env"]["num_uavs"]), json.dumps(_flat(cfg), sort_keys=True)
+        for r in evals:
+            episode = int(float(r["episode"]))
+            wall = max((w for e, w in walls if e <= episode), default=float("nan"))
+            rows.append({"method": cfg["method"], "uavs": n, "budget": int(cfg["episodes"]), "settings": settings,
+                         "seed": int(cfg["seed"]), "episode": episode, "wall": wall, "return": float(r["return"]),
+                         "cfe": float(r["cfe"])})  # fmt: skip
+        for name in ("random", "heuristic"):
+            if results is not None and name in results:
+                refs[n][name].append(float(results[name]["return"]["mean"]))
     if not rows:
         raise ValueError(f"no run directory with an eval.csv under {', '.join(map(str, paths))}")
-    return rows, {k: float(np.mean(v)) for k, v in refs.items()}
+    return rows, {n: {k: float(np.mean(v)) for k, v in by.items()} for n, by in refs.items()}
 
 
 def _walls(run: Path) -> list[tuple[int, float]]:
@@ -84,66 +108,72 @@ def _walls(run: Path) -> list[tuple[int, float]]:
 def levelled_at(values: list[float], scale: float, tolerance: float = LEVEL_TOLERANCE, window: int = LEVEL_WINDOW) -> int | None:
     """Index k of the first evaluation from which the curve ``values`` stays levelled off: every
     evaluation from ``k - window + 1`` to the end of the curve within ``tolerance * scale`` of
-    each other (None: it never is). A band to the end, not a sliding window, so that a slow
-    steady rise (each window flat, the curve not) does not count as levelled."""
+    each other, and at least ``window`` evaluations from k on, so that the level is confirmed by
+    a window of evaluations after it (None: it never is). A band to the end, not a sliding
+    window, so that a slow steady rise (each window flat, the curve not) does not count."""
     if scale <= 0:
         raise ValueError(f"the scale of the levelling criterion must be > 0, got {scale:g}")
-    for k in range(window - 1, len(values)):
+    for k in range(window - 1, len(values) - window + 1):  # at least `window` evaluations from k on
         band = values[k - window + 1 :]
         if max(band) - min(band) <= tolerance * scale:
             return k
     return None
 
 
-def summarize(rows: list[dict[str, Any]], refs: dict[str, float], tolerance: float = LEVEL_TOLERANCE,
+def summarize(rows: list[dict[str, Any]], refs: dict[int, dict[str, float]], tolerance: float = LEVEL_TOLERANCE,
               window: int = LEVEL_WINDOW) -> list[dict[str, Any]]:  # fmt: skip
-    """Per (method, N, training budget): the seed-mean curve over the episodes every seed reached,
-    and where it levels off."""
-    if "random" not in refs or "heuristic" not in refs:
-        raise ValueError("the levelling criterion needs the reference returns: no run has a final evaluation (eval.json)")
-    scale = refs["heuristic"] - refs["random"]
-    groups: dict[tuple[str, int, int], dict[int, dict[int, dict[str, float]]]] = defaultdict(lambda: defaultdict(dict))
+    """Per (method, N, training budget, settings): the seed-mean curve over the episodes every
+    seed reached, and where it levels off (``label`` names the settings that tell apart two
+    groups of one method)."""
+    groups: dict[tuple[str, int, int, str], dict[int, dict[int, dict[str, Any]]]] = defaultdict(lambda: defaultdict(dict))
     for r in rows:
-        groups[r["method"], int(r["uavs"]), int(r["budget"])][int(r["seed"])][r["episode"]] = r
+        groups[r["method"], int(r["uavs"]), int(r["budget"]), r["settings"]][int(r["seed"])][r["episode"]] = r
     out = []
-    for (method, uavs, budget), seeds in sorted(groups.items()):
+    for (method, uavs, budget, settings), seeds in sorted(groups.items()):
+        if "random" not in refs.get(uavs, {}) or "heuristic" not in refs.get(uavs, {}):
+            raise ValueError(f"the levelling criterion needs the reference returns at N = {uavs}: no run there has a final evaluation (eval.json)")
+        scale = refs[uavs]["heuristic"] - refs[uavs]["random"]
         common = sorted(set.intersection(*(set(c) for c in seeds.values())))
+        if not common:
+            raise ValueError(f"{method} at N = {uavs}: its seeds {sorted(seeds)} share no evaluation episode (different eval_every?)")
         ret = [float(np.mean([seeds[s][e]["return"] for s in seeds])) for e in common]
         cfe = [float(np.mean([seeds[s][e]["cfe"] for s in seeds])) for e in common]
         wall = [float(np.mean([seeds[s][e]["wall"] for s in seeds])) for e in common]
         at = levelled_at(ret, scale, tolerance, window)
-        out.append({"method": method, "uavs": uavs, "budget": budget, "seeds": sorted(seeds), "episodes": common, "return": ret, "cfe": cfe, "wall": wall,
+        out.append({"method": method, "uavs": uavs, "budget": budget, "settings": settings, "seeds": sorted(seeds),
+                    "episodes": common, "return": ret, "cfe": cfe, "wall": wall,
                     "levelled_at": common[at] if at is not None else None, "scale": scale})  # fmt: skip
+    for s in out:  # name what tells a group apart from the other groups of its method
+        mine, others = json.loads(s["settings"]), [json.loads(o["settings"]) for o in out if o["method"] == s["method"] and o is not s]
+        differ = sorted(k for k in mine if any(o.get(k) != mine[k] for o in others))
+        s["label"] = s["method"] + (f" ({', '.join(f'{k}={mine[k]}' for k in differ)})" if differ else "")
     return out
 
 
-def markdown(summary: list[dict[str, Any]], refs: dict[str, float], tolerance: float = LEVEL_TOLERANCE,
+def markdown(summary: list[dict[str, Any]], refs: dict[int, dict[str, float]], tolerance: float = LEVEL_TOLERANCE,
              window: int = LEVEL_WINDOW) -> str:  # fmt: skip
-    scale = refs["heuristic"] - refs["random"]
+    scales = "; ".join(f"N = {n}: {tolerance:g} x ({r['heuristic']:.1f} - {r['random']:.1f}) = {tolerance * (r['heuristic'] - r['random']):.1f}"
+                       for n, r in sorted(refs.items()) if any(s["uavs"] == n for s in summary))  # fmt: skip
     lines = [
-        f"Levelled off: the seed-mean return of the last {window} evaluations within {tolerance:g} x (heuristic - random) "
-        f"= {tolerance:g} x ({refs['heuristic']:.1f} - {refs['random']:.1f}) = {tolerance * scale:.1f} of each other, "
-        "together with every later evaluation (a band to the end of the curve).\n",
+        f"Levelled off at evaluation k: the seed-mean return of every evaluation from the {window - 1} before k to the end "
+        f"of the curve within {tolerance:g} x (heuristic - random) of each other ({scales}; the reference policies' "
+        f"returns on the runs' final evaluation episodes), with at least {window} evaluations from k on.\n",
         "| method | N | trained for (episodes) | seeds | levelled off at (episodes) | seed-mean return at each evaluation (episodes: return) | CFE at each evaluation | training wall at the last (s) |",
         "|---|---:|---:|---|---:|---|---|---:|",
     ]
     for s in summary:
         pts = ", ".join(f"{e}: {v:.0f}" for e, v in zip(s["episodes"], s["return"], strict=True))
         cfes = ", ".join(f"{v:.3f}" for v in s["cfe"])
-        lines.append(f"| {s['method']} | {s['uavs']} | {s['budget']} | {','.join(map(str, s['seeds']))} | "
+        lines.append(f"| {s['label']} | {s['uavs']} | {s['budget']} | {','.join(map(str, s['seeds']))} | "
                      f"{_verdict(s)} | {pts} | {cfes} | {s['wall'][-1]:.0f} |")  # fmt: skip
     return "\n".join(lines) + "\n"
 
 
 def _verdict(s: dict[str, Any]) -> str:
-    if s["levelled_at"] is None:
-        return "not within the curve"
-    if s["levelled_at"] == s["episodes"][-1]:
-        return f"{s['levelled_at']} (its last evaluation: whether it stays level is not measured)"
-    return str(s["levelled_at"])
+    return "not within the curve" if s["levelled_at"] is None else str(s["levelled_at"])
 
 
-def figure(rows: list[dict[str, Any]], summary: list[dict[str, Any]], refs: dict[str, float], out: Path) -> Path:
+def figure(rows: list[dict[str, Any]], summary: list[dict[str, Any]], refs: dict[int, dict[str, float]], out: Path) -> Path:
     import matplotlib
 
     matplotlib.use("Agg")
@@ -159,15 +189,18 @@ def figure(rows: list[dict[str, Any]], summary: list[dict[str, Any]], refs: dict
         for s in summary:
             colour = COLOURS.get(s["method"])
             for seed in s["seeds"]:
-                mine = sorted((r[x], r[metric]) for r in rows if (r["method"], r["uavs"], r["budget"], r["seed"]) == (s["method"], s["uavs"], s["budget"], seed))
+                mine = sorted((r[x], r[metric]) for r in rows
+                              if (r["method"], r["uavs"], r["budget"], r["settings"], r["seed"]) == (s["method"], s["uavs"], s["budget"], s["settings"], seed))  # fmt: skip
                 ax.plot(*zip(*mine, strict=True), color=colour, alpha=0.25, lw=0.8)
             xs = s["episodes"] if x == "episode" else s["wall"]
-            ax.plot(xs, s[metric], color=colour, lw=2, marker=".", label=f"{s['method']} (N = {s['uavs']}, {s['budget']} episodes)", ls="-" if s["budget"] == min(b["budget"] for b in summary) else "--")
+            ax.plot(xs, s[metric], color=colour, lw=2, marker=".", label=f"{s['label']}, N = {s['uavs']}, {s['budget']} episodes",
+                    ls="-" if s["label"] == s["method"] and s["budget"] == min(b["budget"] for b in summary) else "--")  # fmt: skip
             if s["levelled_at"] is not None and x == "episode":
                 ax.axvline(s["levelled_at"], color=colour, ls=":", lw=1)
         if metric == "return":
-            for name, ls in (("heuristic", "--"), ("random", "-.")):
-                ax.axhline(refs[name], color="0.4", ls=ls, lw=0.8, label=name)
+            for n in sorted({s["uavs"] for s in summary}):
+                for name, ls in (("heuristic", "--"), ("random", "-.")):
+                    ax.axhline(refs[n][name], color="0.4", ls=ls, lw=0.8, label=f"{name} (N = {n})")
         ax.set_xlabel("training episodes" if x == "episode" else "training wall time (s, log scale; seed mean)")
         if x == "wall":
             ax.set_xscale("log")

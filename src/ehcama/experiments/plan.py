@@ -78,11 +78,16 @@ class Budget:
     """Methods an experiment runs besides its default ones (DEFAULT_METHODS)."""
 
     def trains(self, method: str, uavs: int, seeds: tuple[int, ...]) -> tuple[int, ...]:
-        """The seeds of ``seeds`` that train ``method`` at ``uavs`` UAVs (none: not trained there)."""
+        """The seeds of ``seeds`` that train ``method`` at ``uavs`` UAVs (none: not trained
+        there). A seed count keeps the first seeds of the budget's own list, whatever ``seeds``
+        holds, so that a piece of the grid run with ``--seeds`` never trains outside the grid."""
         if uavs in self.only and method not in self.only[uavs]:
             return ()
-        count = min((self.seed_count[k] for k in (uavs, method) if k in self.seed_count), default=len(seeds))
-        return seeds[:count]
+        counts = [self.seed_count[k] for k in (uavs, method) if k in self.seed_count]
+        if not counts:
+            return seeds
+        allowed = set(self.seeds[: min(counts)])
+        return tuple(s for s in seeds if s in allowed)
 
 
 BUDGETS: dict[str, Budget] = {
@@ -217,6 +222,7 @@ def make_plan(
     if experiment == "ablation" and uavs is not None:
         raise ValueError("ablation runs at one team size: give it with --transfer-from, not --uavs")
     budget = BUDGETS[preset_name]
+    given_methods, given_uavs = bool(methods), uavs is not None
     methods = tuple(methods) if methods else DEFAULT_METHODS[experiment] + budget.extra_methods.get(experiment, ())
     for m in methods:
         if m not in METHODS and not is_peer(m):
@@ -259,5 +265,19 @@ def make_plan(
                     trials += [spec(method, n, seed, (n,)) for n in uavs if n != source and seed in budget.trains(method, n, seeds)]
             else:
                 trials += [spec(method, n, seed, (n,)) for n in uavs if seed in budget.trains(method, n, seeds)]
+    # What the user named and the budget does not train is refused, not dropped: a team size with
+    # no trial, a method named with --methods, and any method of an ablation or transfer at its
+    # source N (the budget's own team sizes are filtered silently: that is the budget's grid).
+    trained = {(t.method, t.uavs) for t in trials}
+    if experiment == "scalability":
+        named = uavs if given_uavs else ()
+        missing = [(m, n) for n in named for m in methods
+                   if (m, n) not in trained and (given_methods or not any(k == n for _, k in trained))]  # fmt: skip
+    else:  # ablation and transfer train at the source N only (transfer's other N are evaluations)
+        missing = [(m, source) for m in methods if (m, source) not in trained] if transfer_from is not None else []
+    if missing:
+        at = "; ".join(f"at N = {n} it trains {', '.join(budget.only[n]) or 'nothing'}" for n in sorted({n for _, n in missing}) if n in budget.only)
+        raise ValueError(f"the {preset_name} budget does not train {', '.join(f'{m} at N = {n}' for m, n in missing)} "
+                         f"({at or 'with these seeds'}); choose other --methods, --uavs, --transfer-from or --seeds")
     return ExperimentPlan(experiment, preset_name, methods, uavs, large, seeds, source, tuple(trials))
 
