@@ -22,7 +22,7 @@ while true; do
     fi
   done
   if ((${#added[@]})); then
-    paths+=("$dir"/*.csv "$dir"/*.md "$dir"/*.json "$dir"/*.png "$dir"/references)
+    paths+=("$dir"/*.csv "$dir"/*.md "$dir"/*.json "$dir"/*.png "$dir"/reference[s])  # a glob: absent, it expands to nothing
     # exactly these paths: a trial still running (no result.json yet) is never committed
     git add -- "${paths[@]}" && git commit -q -m "$(basename "$dir") grid: finished trials ${added[*]}" -- "${paths[@]}" \
       && echo "committed ${added[*]}"

@@ -8,7 +8,7 @@ the same configuration to a budget:
 - ``quick``: fits a 2-core CPU (EHCAMA at 20 UAVs in at most 15 minutes) and learns the task;
   besides the budget it departs from the paper in relative positions and float16 hidden states.
 - ``converged``: ``quick`` trained until the learning curves level off (``CONVERGED_EPISODES``,
-  chosen from measured curves: ``docs/converged-budget.md``); about half an hour per EHCAMA run
+  chosen from measured curves: ``docs/converged-curves.md``); about half an hour per EHCAMA run
   at N = 20 on one core.
 - ``smoke``: seconds, for tests; it exercises every code path, it does not learn much.
 """
@@ -28,7 +28,7 @@ PRESETS: tuple[str, ...] = ("paper", "quick", "converged", "smoke")
 
 CONVERGED_EPISODES = 1_600
 """The training budget of ``converged``: where the learning curves of EHCAMA, SAC and DHCAMA at
-N = 20 level off (``docs/converged-budget.md`` gives the curves and the criterion)."""
+N = 20 level off (``docs/converged-curves.md`` and ``.png`` give the curves, the README the choice; the criterion is ``ehcama.experiments.levelling``)."""
 HiddenDtype = Literal["float16", "bfloat16", "float32"]
 
 

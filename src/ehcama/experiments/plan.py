@@ -19,7 +19,7 @@ that the whole scalability grid fits a 2-core CPU):
   about two minutes); in transfer, the reference runs trained at each other N use the first seed only
   (the transferred policies use both), so that transfer alone fits its time.
 - ``converged``: the ``converged`` training preset (``quick`` trained until the learning curves
-  level off; ``docs/converged-budget.md``), 100 evaluation episodes per point (4 at the large
+  level off; ``docs/converged-curves.md``), 100 evaluation episodes per point (4 at the large
   teams). Only N = 20 has every method, 5 seeds (the peers 3); N = 50 trains EHCAMA, DHCAMA, HAMA
   and SAC with 3 seeds; transfer evaluates the N = 20 policies at 10 to 1000 UAVs, next to the
   N = 50 ones trained there. Several hours of 2 cores: run it in pieces (``--methods``,
