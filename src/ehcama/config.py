@@ -7,7 +7,7 @@ the same configuration to a budget:
   50K-timeslot replay, absolute local states, exact hidden states); GPU or cluster.
 - ``quick``: fits a 2-core CPU (EHCAMA at 20 UAVs in at most 15 minutes) and learns the task;
   besides the budget it departs from the paper in relative positions and float16 hidden states.
-- ``converged``: ``quick`` trained until the learning curves level off (``CONVERGED_EPISODES``,
+- ``converged``: ``quick`` trained until EHCAMA's learning curve levels off (``CONVERGED_EPISODES``,
   chosen from measured curves: ``docs/converged-curves.md``); about half an hour per EHCAMA run
   at N = 20 on one core.
 - ``smoke``: seconds, for tests; it exercises every code path, it does not learn much.
@@ -27,8 +27,10 @@ Preset = Literal["paper", "quick", "converged", "smoke"]
 PRESETS: tuple[str, ...] = ("paper", "quick", "converged", "smoke")
 
 CONVERGED_EPISODES = 1_600
-"""The training budget of ``converged``: where the learning curves of EHCAMA, SAC and DHCAMA at
-N = 20 level off (``docs/converged-curves.md`` and ``.png`` give the curves, the README the choice; the criterion is ``ehcama.experiments.levelling``)."""
+"""The training budget of ``converged``: EHCAMA's learning curve at N = 20 levels off at 1,120
+episodes, and 1,600 confirms it with three more evaluations; DHCAMA and SAC still rise there
+(``docs/converged-curves.md`` and ``.png``; the criterion is ``ehcama.experiments.levelling``;
+the README gives the choice and what longer runs of DHCAMA and SAC reach)."""
 HiddenDtype = Literal["float16", "bfloat16", "float32"]
 
 

@@ -165,12 +165,8 @@ def markdown(summary: list[dict[str, Any]], refs: dict[int, dict[str, float]], t
         pts = ", ".join(f"{e}: {v:.0f}" for e, v in zip(s["episodes"], s["return"], strict=True))
         cfes = ", ".join(f"{v:.3f}" for v in s["cfe"])
         lines.append(f"| {s['label']} | {s['uavs']} | {s['budget']} | {','.join(map(str, s['seeds']))} | "
-                     f"{_verdict(s)} | {pts} | {cfes} | {s['wall'][-1]:.0f} |")  # fmt: skip
+                     f"{s['levelled_at'] or 'not within the curve'} | {pts} | {cfes} | {s['wall'][-1]:.0f} |")  # fmt: skip
     return "\n".join(lines) + "\n"
-
-
-def _verdict(s: dict[str, Any]) -> str:
-    return "not within the curve" if s["levelled_at"] is None else str(s["levelled_at"])
 
 
 def figure(rows: list[dict[str, Any]], summary: list[dict[str, Any]], refs: dict[int, dict[str, float]], out: Path) -> Path:

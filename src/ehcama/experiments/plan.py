@@ -118,6 +118,11 @@ BUDGETS: dict[str, Budget] = {
 }  # fmt: skip
 
 
+def config_digest(config: dict[str, Any]) -> str:
+    """8 hex digits that change with any value of a config dict (a trial's key, a cached file's name)."""
+    return hashlib.sha256(json.dumps(config, sort_keys=True).encode()).hexdigest()[:8]
+
+
 @dataclass(frozen=True)
 class TrialSpec:
     """One training run and the team sizes its policy is evaluated at."""
@@ -134,8 +139,7 @@ class TrialSpec:
 
     @property
     def key(self) -> str:
-        digest = hashlib.sha256(json.dumps(self.config, sort_keys=True).encode()).hexdigest()[:8]
-        return f"{self.method}-n{self.uavs}-s{self.seed}-{digest}"
+        return f"{self.method}-n{self.uavs}-s{self.seed}-{config_digest(self.config)}"
 
     def train_config(self) -> TrainConfig:
         """The training config (for a peer method: its scenario, seed and budget)."""

@@ -1,7 +1,7 @@
 """The reference policies on the trials' own evaluation episodes.
 
 Every trial of seed ``s`` evaluated at N UAVs runs episodes 0 to E-1 of the evaluation seed
-``s + EVAL_SEED_OFFSET`` (:func:`ehcama.experiments.trial._evaluate`). The ``random`` and
+``s + EVAL_SEED_OFFSET`` (:func:`ehcama.experiments.trial.trial_episodes`). The ``random`` and
 ``heuristic`` policies (``ehcama.envs.policies``) run on exactly those episodes here, so an
 experiment's tables can put each method next to them episode by episode (the heuristic sees the
 global state: it is the bar a learned swarm has to clear, not a method of the paper).
@@ -12,7 +12,6 @@ Each (policy, scenario, seed, episodes) is computed once and kept in
 
 from __future__ import annotations
 
-import hashlib
 import json
 from dataclasses import replace
 from pathlib import Path
@@ -21,6 +20,7 @@ from typing import Any
 import numpy as np
 
 from ehcama.evaluation import METRICS
+from ehcama.experiments.plan import ExperimentPlan, config_digest
 
 REFERENCE_POLICIES: tuple[str, ...] = ("random", "heuristic")
 
@@ -30,15 +30,14 @@ def reference_label(policy: str) -> str:
     return f"{policy} (reference)"
 
 
-def reference_rows(plan: Any, rows: list[dict[str, Any]], out: Path) -> list[dict[str, Any]]:
+def reference_rows(plan: ExperimentPlan, rows: list[dict[str, Any]], out: Path) -> list[dict[str, Any]]:
     """Rows like a trial's (method ``"<policy> (reference)"``, trained N = evaluated N) of each
     reference policy for every (evaluated N, seed, episodes) of the rows of policies evaluated
     at the N they were trained at."""
     from ehcama.envs.config import ReconConfig
     from ehcama.envs.policies import make_policy
-    from ehcama.evaluation import run_episodes
+    from ehcama.experiments.trial import trial_episodes
     from ehcama.io import atomic_write_json
-    from ehcama.train import EVAL_SEED_OFFSET
 
     scenarios = {(t.uavs, t.seed): t.config["env"] for t in plan.trials if "env" in t.config}
     wanted = sorted({(int(r["eval_uavs"]), int(r["seed"]), int(r["eval_episodes"])) for r in rows
@@ -49,13 +48,12 @@ def reference_rows(plan: Any, rows: list[dict[str, Any]], out: Path) -> list[dic
         if env is None:
             continue
         scenario = replace(ReconConfig.from_dict(env), num_uavs=n)
-        digest = hashlib.sha256(json.dumps(scenario.to_dict(), sort_keys=True).encode()).hexdigest()[:8]
+        digest = config_digest(scenario.to_dict())
         for policy in REFERENCE_POLICIES:
             path = Path(out) / "references" / f"{policy}-n{n}-s{seed}-e{episodes}-{digest}.json"
             data = _read(path)
             if data is None:
-                per_episode = run_episodes(make_policy(policy, seed=seed), scenario, episodes, seed=seed + EVAL_SEED_OFFSET,
-                                           num_envs=max(1, min(episodes, 64, 2048 // n)))  # fmt: skip
+                per_episode = trial_episodes(make_policy(policy, seed=seed), scenario, episodes, seed)
                 data = {"policy": policy, "uavs": n, "seed": seed, "episodes": episodes,
                         "per_episode": {m: [float(v) for v in per_episode[m]] for m in METRICS}}  # fmt: skip
                 path.parent.mkdir(parents=True, exist_ok=True)

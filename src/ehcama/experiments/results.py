@@ -153,8 +153,8 @@ def write_results(plan: ExperimentPlan, out: Path) -> dict[str, Any]:
         write_result_file(paths["curves"], _csv(curves, CURVE_FIELDS))
     values = per_episode_values(rows)
     # the reference policies on the same episodes, in the tables only (they have no training run)
-    refs = reference_rows(plan, rows, out)
-    text = markdown(plan, rows + refs, curves if plan.experiment == "ablation" else []) + rliable_tables(plan, {**values, **per_episode_values(refs)})
+    shown = rows + reference_rows(plan, rows, out)
+    text = markdown(plan, shown, curves if plan.experiment == "ablation" else []) + rliable_tables(plan, per_episode_values(shown))
     write_result_file(paths["md"], text)
     paths["marl_eval"] = out / "marl_eval.json"
     write_result_file(paths["marl_eval"], json.dumps(marl_eval(plan, rows, values), indent=2, sort_keys=True) + "\n")

@@ -91,6 +91,18 @@ def _curve(spec: TrialSpec, run_dir: Path) -> list[dict[str, Any]]:
              **{m: float(r[m]) for m in METRICS}} for r in rows]  # fmt: skip
 
 
+def trial_episodes(policy: Any, scenario: Any, episodes: int, seed: int, device: torch.device | None = None) -> dict[str, np.ndarray]:
+    """``policy`` on the evaluation episodes of a trial of ``seed`` (``run_episodes``' per-episode
+    metrics): episodes 0 to ``episodes - 1`` of ``seed + EVAL_SEED_OFFSET``, the run's own
+    evaluation episodes, so that every method (and every reference policy) at a seed sees the same
+    PoI layouts and starts. At most 64 envs at a time, fewer at large N to bound the memory (a swarm
+    that gathers makes the observation graph's edge list grow as N^2 per env); episode k does not
+    depend on the width."""
+    width = max(1, min(episodes, 64, 2048 // scenario.num_uavs))
+    on = {} if device is None else {"device": device}  # None: run_episodes' own default
+    return run_episodes(policy, scenario, episodes, seed=seed + EVAL_SEED_OFFSET, num_envs=width, **on)
+
+
 def _evaluate(spec: TrialSpec, run_dir: Path, uavs: int, episodes: int, device: torch.device) -> dict[str, Any]:
     from ehcama.agent import load_controller
 
@@ -101,11 +113,7 @@ def _evaluate(spec: TrialSpec, run_dir: Path, uavs: int, episodes: int, device: 
         cfg, controller = load_controller(run_dir, deterministic=True, seed=spec.seed, device=device)
     scenario = replace(cfg.env, num_uavs=uavs)
     start = time.perf_counter()
-    # The same evaluation episodes as the run's own evaluations: every method at a seed sees the same
-    # PoI layouts and starts. At most 64 envs at a time, fewer at large N to bound the memory
-    # (a swarm that gathers makes the observation graph's edge list grow as N^2 per env).
-    width = max(1, min(episodes, 64, 2048 // uavs))
-    per_episode = run_episodes(controller, scenario, episodes, seed=spec.seed + EVAL_SEED_OFFSET, num_envs=width, device=device)
+    per_episode = trial_episodes(controller, scenario, episodes, spec.seed, device)
     return {"uavs": uavs, "episodes": episodes, "wall_s": round(time.perf_counter() - start, 2),
             **{m: float(np.mean(per_episode[m])) for m in METRICS},
             "per_episode": {m: [float(v) for v in per_episode[m]] for m in METRICS}}  # fmt: skip
