@@ -180,6 +180,10 @@ def test_smoke_experiments_through_ray_share_runs_and_redraw_from_files(tmp_path
     assert "4 trials, 1 already finished, 3 to run" in capsys.readouterr().out
     curves = read(out / "ablation_curves.csv")
     assert {r["method"] for r in curves} == {"ehcama", "variant-b"} and len({r["episode"] for r in curves}) >= 2
+    # the directory's one marl-eval file holds the evaluations of all three experiments
+    marl = json.loads((out / "marl_eval.json").read_text())["ehcama"]
+    assert set(marl["recon_n4"]) == {"ehcama", "maddpg", "variant-b"} and set(marl["recon_n4"]["ehcama"]) == {"seed_0", "seed_1"}
+    assert set(marl["recon_n6"]) == {"ehcama", "maddpg", "ehcama-from-n4"} and set(marl["recon_n12"]) == {"ehcama-from-n4"}
     assert main(["experiment", "scalability", "--methods", "ehcama,maddpg", "--uavs", "4,6", *common]) == 0
     assert "4 trials, 4 already finished, 0 to run" in capsys.readouterr().out
     # The figures come from the result files alone.

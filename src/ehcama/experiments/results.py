@@ -8,7 +8,8 @@
 ``ablation_curves.csv``(ablation only) CFE and the other metrics of the periodic evaluations
                        against training episodes, per method and seed
 ``marl_eval.json``     every evaluation in marl-eval's format (environment -> task -> algorithm
-                       -> seed -> step), to pool with other BenchMARL / marl-eval studies
+                       -> seed -> step), to pool with other BenchMARL / marl-eval studies; one
+                       file for the directory: each experiment merges its entries into it
 
 Peer methods (``benchmarl-*``, :mod:`.peers`) are rows like any other, marked "(peer)" in the
 Markdown tables.
@@ -157,7 +158,8 @@ def write_results(plan: ExperimentPlan, out: Path) -> dict[str, Any]:
     text = markdown(plan, shown, curves if plan.experiment == "ablation" else []) + rliable_tables(plan, per_episode_values(shown))
     write_result_file(paths["md"], text)
     paths["marl_eval"] = out / "marl_eval.json"
-    write_result_file(paths["marl_eval"], json.dumps(marl_eval(plan, rows, values), indent=2, sort_keys=True) + "\n")
+    merged = merge_marl_eval(paths["marl_eval"], marl_eval(plan, rows, values))
+    write_result_file(paths["marl_eval"], json.dumps(merged, indent=2, sort_keys=True) + "\n")
     return {"rows": len(rows), "missing": missing, "paths": paths}
 
 
@@ -230,6 +232,33 @@ def rliable_tables(plan: ExperimentPlan, values: dict[tuple[str, int, int, int],
         text += (f"| {label(method)} | {trained} | {n} | {shape[0]} x {shape[1]} | "
                  + " | ".join(_cell(iqm[m][f"{k}"]) for m in metrics) + " | " + " | ".join(probs) + " |\n")  # fmt: skip
     return text
+
+
+def merge_marl_eval(path: Path, new: dict[str, Any]) -> dict[str, Any]:
+    """``new`` merged into the marl-eval file at ``path``, so that the experiments sharing a
+    directory (scalability, transfer, ablation) all stay in its one ``marl_eval.json``.
+
+    The entries are merged down to the seed: a seed of an algorithm on a task that ``new`` holds
+    replaces the file's (the same trial gives the same entry, a rerun its new one); the file's
+    other entries are kept. A missing or unreadable file counts as empty (the file is derived
+    from the trials: rerunning an experiment brings its entries back).
+    """
+    try:
+        merged = json.loads(path.read_text())
+    except (OSError, ValueError):
+        merged = {}
+    if not isinstance(merged, dict):
+        merged = {}
+    for env, tasks in new.items():
+        kept_tasks = merged[env] if isinstance(merged.get(env), dict) else {}
+        for task, algorithms in tasks.items():
+            kept_algorithms = kept_tasks[task] if isinstance(kept_tasks.get(task), dict) else {}
+            for algorithm, seeds in algorithms.items():
+                kept_seeds = kept_algorithms[algorithm] if isinstance(kept_algorithms.get(algorithm), dict) else {}
+                kept_algorithms[algorithm] = {**kept_seeds, **seeds}
+            kept_tasks[task] = kept_algorithms
+        merged[env] = kept_tasks
+    return merged
 
 
 def marl_eval(plan: ExperimentPlan, rows: list[dict[str, Any]],
