@@ -256,6 +256,18 @@ def test_a_failed_trial_is_reported_and_the_others_land(tmp_path, capsys, monkey
     assert "ehcama: trial failed: ddpg-n4-s0-" in err and "RuntimeError: at the end" in err
     assert "1 of 2 trials are incomplete (1 failed this time); run the same command again" in err
     assert [r["method"] for r in read(tmp_path / "scalability.csv")] == ["sac"]
+    # --no-train writes the tables of the finished trials and trains nothing
+    monkeypatch.setattr(runner, "execute_trial", lambda *a, **k: pytest.fail("--no-train trained a trial"))
+    (tmp_path / "scalability.md").unlink()
+    assert main([*args, "--no-train"]) == 0
+    out, err = capsys.readouterr()
+    assert "--no-train: the results of the 1 finished trials of 2; 1 not finished, not trained" in out and not err
+    assert "| sac | 4 | 4 | 1 |" in (tmp_path / "scalability.md").read_text()
+    assert main(["experiment", "scalability", "--preset", "smoke", "--methods", "ddpg", "--uavs", "4", "--seeds", "0",
+                 "--no-train", "--out", str(tmp_path)]) == 2  # fmt: skip
+    assert "--no-train: none of the 1 trials of this scalability has a result in" in capsys.readouterr().err
+    assert main(["experiment", "scalability", "--no-train", "--out", str(tmp_path / "none")]) == 2
+    assert "holds none" in capsys.readouterr().err and not (tmp_path / "none").exists()
     monkeypatch.setattr(runner, "execute_trial", real)
     assert main(args) == 0  # the retry runs only the failed trial
     assert "2 trials, 1 already finished, 1 to run" in capsys.readouterr().out

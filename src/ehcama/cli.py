@@ -313,9 +313,10 @@ def _int_list(option: str, text: str | None) -> tuple[int, ...] | None:
 @click.option("--address", default=None, help="Ray cluster address (default: $RAY_ADDRESS, else a local Ray on this machine).")
 @click.option("--max-concurrent", default=0, show_default=True, help="Trials at once (0: as many as the resources allow).")
 @click.option("--backend", default="ray", show_default=True, help="ray (Ray Tune) or local (this process, one trial at a time).")
+@click.option("--no-train", is_flag=True, help="Train nothing: write the result files and figure from the trials already finished in --out.")
 def experiment(experiment: str, preset_name: str, out: Path | None, methods: str | None, uavs: str | None, large: str | None,
                transfer_from: int | None, seeds: str | None, overrides: tuple[str, ...], cpus_per_trial: float,
-               gpus_per_trial: float, address: str | None, max_concurrent: int, backend: str) -> None:  # fmt: skip
+               gpus_per_trial: float, address: str | None, max_concurrent: int, backend: str, no_train: bool) -> None:  # fmt: skip
     """Run one of the paper's experiments and write its results CSV, Markdown table and figure."""
     from ehcama.experiments import make_plan, run_experiment
 
@@ -327,12 +328,20 @@ def experiment(experiment: str, preset_name: str, out: Path | None, methods: str
         transfer_from=transfer_from, overrides=_parse_overrides(overrides) or None,
     )  # fmt: skip
     out = out if out is not None else Path("results") / preset_name
-    summary = run_experiment(plan, out, backend=backend, cpus_per_trial=cpus_per_trial, gpus_per_trial=gpus_per_trial,
-                             address=address, max_concurrent=max_concurrent, echo=click.echo)  # fmt: skip
+    if no_train and not (out / "trials").is_dir():
+        _fail(f"--no-train writes the results of the trials in --out, and {out} holds none")
+    summary = run_experiment(plan, out, train=not no_train, backend=backend, cpus_per_trial=cpus_per_trial,
+                             gpus_per_trial=gpus_per_trial, address=address, max_concurrent=max_concurrent, echo=click.echo)  # fmt: skip
     results = summary["results"]
     click.echo((out / f"{plan.experiment}.md").read_text())
     for path in (*results["paths"].values(), *summary["figures"]):
         click.echo(f"wrote {path}")
+    if no_train:
+        click.echo(f"--no-train: the results of the {summary['skipped']} finished trials of {summary['trials']}; "
+                   f"{len(results['missing'])} not finished, not trained")  # fmt: skip
+        if summary["figure_error"]:
+            click.echo(f"ehcama: no figure: {summary['figure_error']}", err=True)
+        return
     click.echo(f"{summary['ran']} trials run, {summary['skipped']} reused, in {summary['wall_s']:.0f} s")
     for line in summary["errors"]:
         click.echo(f"ehcama: trial failed: {line}", err=True)

@@ -22,19 +22,32 @@ from ehcama.experiments.plan import (
     make_plan,
 )
 from ehcama.experiments.results import write_results
-from ehcama.experiments.runner import check_options, experiment_lock, run_locked, run_plan
-from ehcama.experiments.trial import execute_trial
+from ehcama.experiments.runner import check_options, experiment_lock, run_locked, run_plan, trial_dir
+from ehcama.experiments.trial import execute_trial, read_result
 
 
-def run_experiment(plan: ExperimentPlan, out: Path, **options: Any) -> dict[str, Any]:
+def run_experiment(plan: ExperimentPlan, out: Path, train: bool = True, **options: Any) -> dict[str, Any]:
     """Run ``plan`` into ``out`` (see :func:`run_plan` for the options), then write its result
-    files and figure from the trial directories; returns the run summary with ``results``."""
+    files and figure from the trial directories; returns the run summary with ``results``.
+
+    ``train=False`` trains nothing: the result files and figure are written from the trials
+    already finished in ``out`` (a grid still running elsewhere, or stopped half-way), and the
+    others are in ``results["missing"]``.
+    """
     opts = {"backend": "ray", "cpus_per_trial": 1.0, "gpus_per_trial": 0.0, "address": None, "max_concurrent": 0,
             "verbose": 1, "echo": print, **options}  # fmt: skip
-    check_options(**opts)
+    if train:
+        check_options(**opts)
+    elif not any(read_result(trial_dir(Path(out), spec)) for spec in plan.trials):
+        raise ValueError(f"--no-train: none of the {len(plan.trials)} trials of this {plan.experiment} has a result in {out}")
     with experiment_lock(Path(out)):  # the grid and the result files, by one driver
-        summary = run_locked(plan, Path(out), **opts)
+        if train:
+            summary = run_locked(plan, Path(out), **opts)
+        else:
+            summary = {"trials": len(plan.trials), "skipped": 0, "ran": 0, "errors": [], "wall_s": 0.0}
         summary["results"] = write_results(plan, Path(out))
+        if not train:
+            summary["skipped"] = len(plan.trials) - len(summary["results"]["missing"])
         summary["figures"], summary["figure_error"] = [], None
         if summary["results"]["rows"]:
             try:
