@@ -22,7 +22,13 @@ from ehcama.experiments.plan import (
     make_plan,
 )
 from ehcama.experiments.results import write_results
-from ehcama.experiments.runner import check_options, experiment_lock, run_locked, run_plan, trial_dir
+from ehcama.experiments.runner import (
+    check_options,
+    experiment_lock,
+    run_locked,
+    run_plan,
+    trial_dir,
+)
 from ehcama.experiments.trial import execute_trial, read_result
 
 
