@@ -1,7 +1,7 @@
 #!/usr/bin/env bash
 # The `converged` grid in the order its pieces answer questions (README, "Results at the
 # converged budget"): the budget-choosing curves first, then three seeds of every method the
-# claims still lack, the rest after. Each piece is an
+# claims still lack, the BenchMARL peers (3 seeds each), the rest after. Each piece is an
 # ordinary `ehcama experiment` run: finished trials are skipped, unfinished ones resume from
 # their checkpoints, so this script can be stopped and started again at any point. Exits 1 when
 # a piece failed (run it again to retry). Do not edit it while it runs: bash reads it as it goes.
@@ -13,6 +13,7 @@ run() { ehcama experiment "$@" --preset converged --cpus-per-trial 1 --max-concu
 run scalability --out "$out" --uavs 20 --methods ehcama,dhcama --seeds 0,1,2
 run scalability --out "$out" --uavs 20 --methods sac --seeds 0,1,2,3,4
 run scalability --out "$out" --uavs 20 --methods variant-a,hama,maddpg --seeds 0,1,2
+run scalability --out "$out" --uavs 20 --methods benchmarl-mappo,benchmarl-masac,benchmarl-ippo --seeds 0,1,2
 run scalability --out "$out-absolute" --uavs 20 --methods ehcama --seeds 0,1,2 --set relative_positions=false
 run scalability --out "$out" --uavs 20 --methods ehcama,dhcama,variant-a,hama,maddpg --seeds 3,4
 run ablation --out "$out"
