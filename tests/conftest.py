@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import os
 from collections.abc import Callable
 from pathlib import Path
 
@@ -10,6 +11,16 @@ import torch
 
 from ehcama.config import TrainConfig
 from ehcama.train import Trainer
+
+# The suite runs on pytest-xdist workers (pyproject: ``-n auto``). Each worker gets an equal share
+# of the cores as torch intra-op threads, and so do the subprocesses its tests start (through
+# OMP_NUM_THREADS, which torch reads at import), so that workers do not oversubscribe the
+# machine and a test that compares a subprocess's run with one in the worker compares runs made
+# with the same thread count (RL training is chaotic: another thread count rounds differently).
+if "PYTEST_XDIST_WORKER_COUNT" in os.environ:
+    _share = max(1, (os.cpu_count() or 1) // int(os.environ["PYTEST_XDIST_WORKER_COUNT"]))
+    os.environ["OMP_NUM_THREADS"] = str(_share)
+    torch.set_num_threads(_share)
 
 
 @pytest.fixture(autouse=True)

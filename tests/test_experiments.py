@@ -165,6 +165,7 @@ def test_result_files_hold_the_few_seed_statistics_of_every_episode(tmp_path):
 
 # ---------------------------------------------------------------- the real Ray path, the CLI and the figures
 @pytest.mark.slow
+@pytest.mark.xdist_group("ray")  # one Ray cluster at a time: see tests/test_faults.py
 def test_smoke_experiments_through_ray_share_runs_and_redraw_from_files(tmp_path, capsys):
     pytest.importorskip("ray")
     out = tmp_path / "exp"

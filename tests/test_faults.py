@@ -29,6 +29,11 @@ import pytest
 from ehcama.cli import main
 from ehcama.experiments import make_plan, run_experiment
 
+# One xdist worker runs this module (its grid fixture is built once) and, in turn, the other
+# test that starts a Ray cluster (tests/test_experiments.py): two clusters at once on two cores
+# would starve the node health checks this module's cluster test relies on.
+pytestmark = pytest.mark.xdist_group("ray")
+
 HOOK = Path(__file__).parent / "fault_hook"
 METHODS = ("sac", "ddpg")
 GRID = ["experiment", "scalability", "--preset", "smoke", "--methods", ",".join(METHODS), "--uavs", "4", "--seeds", "0"]

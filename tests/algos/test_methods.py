@@ -12,8 +12,9 @@ import torch
 from test_maxent import collected_trainer
 
 from ehcama.agent import load_learner
-from ehcama.algos import METHODS, build_learner, register
+from ehcama.algos import LEARNERS, METHODS, build_learner, register
 from ehcama.algos.a2c import ValueNetwork
+from ehcama.algos.registry import ON_POLICY_LEARNERS
 from ehcama.cli import main
 from ehcama.config import preset
 from ehcama.envs import ReconEnv
@@ -26,7 +27,7 @@ DDPG = sorted(m for m, s in METHODS.items() if s.learner == "ddpg")
 FLAT = sorted(m for m, s in METHODS.items() if s.encoder == "flat")
 HGAT = sorted(m for m, s in METHODS.items() if s.encoder == "hgat")
 # critics with an action input Q(o, a, h); the a2c learner's critic is a state value V(o, h)
-Q_CRITICS = sorted(m for m, s in METHODS.items() if s.learner != "a2c")
+Q_CRITICS = sorted(m for m, s in METHODS.items() if s.learner not in ON_POLICY_LEARNERS)
 
 # Table 1 of SPEC section 3, written out (policy, E, H, S, R, C)
 TABLE_1 = {
@@ -296,3 +297,8 @@ def test_critic_target_is_checked_at_registration():
     with pytest.raises(ValueError, match="on-policy learner has no critic target"):
         register(replace(METHODS["variant-b"], name="variant-b-bad", critic_target="target_actor"))
     assert "sac-bad" not in METHODS and "variant-b-bad" not in METHODS
+
+
+def test_the_registry_knows_which_learners_are_on_policy():
+    # the registry checks critic targets by ON_POLICY_LEARNERS: it must agree with the classes
+    assert {kind for kind, cls in LEARNERS.items() if not cls.off_policy} == ON_POLICY_LEARNERS

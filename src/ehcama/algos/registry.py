@@ -13,6 +13,10 @@ EncoderKind = Literal["hgat", "flat"]
 PolicyKind = Literal["gaussian", "deterministic"]
 LearnerKind = Literal["maxent", "ddpg", "a2c", "maddpg"]
 CriticTarget = Literal["target_actor", "current_policy"]
+ON_POLICY_LEARNERS = frozenset({"a2c"})
+"""The learners that train from on-policy rollouts (no replay, no critic target). The learner
+classes live in ``ehcama.algos``, which imports this module, so the registry cannot ask them;
+``tests/algos/test_methods.py`` checks this set against every class's ``off_policy``."""
 
 
 @dataclass(frozen=True)
@@ -97,7 +101,7 @@ def register(spec: MethodSpec) -> MethodSpec:
         # the communication layer would hand a UAV's own action back to it through its
         # neighbours' messages, a path the actor loss does not detach
         raise ValueError(f"method {spec.name!r}: critic_sees_actions needs communication=False")
-    on_policy = spec.learner == "a2c"
+    on_policy = spec.learner in ON_POLICY_LEARNERS
     if spec.critic_target not in ((None,) if on_policy else ("target_actor", "current_policy")):
         accepted = "None (an on-policy learner has no critic target)" if on_policy else "'target_actor', 'current_policy'"
         raise ValueError(f"method {spec.name!r}: critic_target must be {accepted}, got {spec.critic_target!r}")
