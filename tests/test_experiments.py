@@ -105,6 +105,8 @@ def test_a_finished_trial_only_runs_the_evaluations_it_lacks(tmp_path, monkeypat
     wider = smoke_spec(uavs=(4,), large=(6, 12))
     assert wider.key == first.key and not is_finished(wider, tmp_path / "t")
     monkeypatch.setattr(Trainer, "train", lambda *a, **k: pytest.fail("a finished run was trained again"))
+    # as on another machine, where only the committed small files are: policy.pt, no checkpoints
+    shutil.rmtree(tmp_path / "t" / "run" / "checkpoints")
     result = execute_trial(wider, tmp_path / "t")
     assert [r["eval_uavs"] for r in result["rows"]] == [4, 6, 12]
     assert is_finished(wider, tmp_path / "t") and is_finished(first, tmp_path / "t")

@@ -5,6 +5,7 @@ from __future__ import annotations
 import csv
 import json
 import os
+import shutil
 import signal
 import subprocess
 import sys
@@ -15,6 +16,7 @@ from pathlib import Path
 import pytest
 import torch
 
+from ehcama.agent import POLICY_FILE
 from ehcama.algos import METHODS
 from ehcama.cli import main
 from ehcama.config import preset
@@ -275,6 +277,37 @@ def test_damaged_run_directories_give_one_line_errors(tmp_path, capsys, referenc
 
 
 # ---------------------------------------------------------------------------- faults
+def test_a_finished_run_keeps_its_policy_without_its_checkpoints(tmp_path, capsys, reference_run):
+    # policy.pt (the actor alone) evaluates the run exactly as its last checkpoint does, at its
+    # own N and at another, once the checkpoints are gone (a grid's committed trials)
+    assert (reference_run / POLICY_FILE).stat().st_size < (reference_run / "checkpoints" / "last.pt").stat().st_size / 4
+    run = tmp_path / "run"
+    shutil.copytree(reference_run, run)
+    evaluations = [["evaluate", str(run), "--episodes", "3", "--json"], ["evaluate", str(run), "--episodes", "2", "--uavs", "7", "--json"]]
+    with_checkpoint = [run_cli(capsys, *args) for args in evaluations]
+    shutil.rmtree(run / "checkpoints")
+    assert [run_cli(capsys, *args) for args in evaluations] == with_checkpoint
+    assert all(code == 0 for code, _, _ in with_checkpoint)
+    # a run finished before runs wrote policy.pt gains it from its checkpoint when resumed
+    old = tmp_path / "old"
+    shutil.copytree(reference_run, old)
+    (old / POLICY_FILE).unlink()
+    assert main(["train", "--resume", str(old)]) == 0
+    assert torch.equal(*(load_checkpoint(d / POLICY_FILE)["actor"]["head.mu.weight"] for d in (old, reference_run)))
+    # neither file: one line
+    (run / POLICY_FILE).unlink()
+    code, _, err = run_cli(capsys, "evaluate", str(run), "--episodes", "1")
+    assert code == 2 and "holds no trained policy" in err and err.count("\n") == 1
+    # a policy.pt of another config is refused
+    shutil.copytree(reference_run, other := tmp_path / "other")
+    shutil.rmtree(other / "checkpoints")
+    config = json.loads((other / "config.json").read_text())
+    config["config"]["lr"] = 0.5
+    (other / "config.json").write_text(json.dumps(config))
+    code, _, err = run_cli(capsys, "evaluate", str(other), "--episodes", "1")
+    assert code == 2 and f"{POLICY_FILE} was written with a different config" in err
+
+
 def test_a_non_finite_loss_stops_cleanly_with_the_last_good_checkpoint(tmp_path, monkeypatch):
     cfg = replace(preset("smoke"), device="cpu", episodes=16, checkpoint_every=4, final_eval_episodes=2)
     trainer = Trainer(cfg, tmp_path / "run", progress=False)

@@ -14,7 +14,7 @@ from ehcama.algos import Learner, build_learner, get_method
 from ehcama.config import TrainConfig
 from ehcama.envs.obs import ReconObs
 from ehcama.envs.recon import ReconEnv
-from ehcama.io import load_checkpoint
+from ehcama.io import load_checkpoint, save_checkpoint
 from ehcama.nn import Actor
 
 
@@ -88,7 +88,52 @@ def load_learner(run_dir: Path, checkpoint: str = "last.pt", device: str | torch
     return cfg, learner, payload
 
 
+POLICY_FILE = "policy.pt"
+"""A finished run's trained policy alone: the actor's weights (0.05 to 0.9 MB at d = 64), what
+evaluation and transfer need. Kept where the checkpoints (tens of MB: the replay) are not, such
+as an experiment grid's committed trials, so that a policy outlives the machine that trained it."""
+
+
+def save_policy(run_dir: Path, cfg: TrainConfig, actor: Actor, episodes: int) -> None:
+    """Write ``policy.pt`` (atomically; loaded with ``weights_only=True`` like a checkpoint)."""
+    save_checkpoint(Path(run_dir) / POLICY_FILE,
+                    {"config": cfg.to_dict(), "episodes": episodes, "actor": actor.state_dict()})  # fmt: skip
+
+
+def export_policy(run_dir: Path) -> bool:
+    """Write ``policy.pt`` of a finished run from its last checkpoint when it has none (a run
+    trained before runs wrote it); True when it was written."""
+    run_dir = Path(run_dir)
+    if (run_dir / POLICY_FILE).is_file() or not (run_dir / "checkpoints" / "last.pt").is_file():
+        return False
+    cfg, learner, payload = load_learner(run_dir)
+    save_policy(run_dir, cfg, learner.actor, int(payload["counters"]["episodes"]))
+    return True
+
+
+def load_actor(run_dir: Path, device: str | torch.device = "cpu") -> tuple[TrainConfig, Actor]:
+    """Config and trained actor of a run directory: from its last checkpoint when it has one
+    (the newest state), else from ``policy.pt``."""
+    run_dir = Path(run_dir)
+    cfg = read_run_config(run_dir)
+    if (run_dir / "checkpoints" / "last.pt").is_file():
+        _, learner, _ = load_learner(run_dir, device=device)
+        return cfg, learner.actor
+    if not (run_dir / POLICY_FILE).is_file():
+        raise ValueError(f"{run_dir} holds no trained policy: checkpoints/last.pt does not exist, nor {POLICY_FILE}")
+    payload = load_checkpoint(run_dir / POLICY_FILE, map_location=device)
+    if payload.get("config") != cfg.to_dict():
+        raise ValueError(f"{run_dir}: {POLICY_FILE} was written with a different config than config.json")
+    actor = build_learner(cfg).actor.to(device)
+    try:
+        actor.load_state_dict(payload["actor"])
+    except (RuntimeError, KeyError) as exc:
+        first = str(exc).strip().splitlines()[0]
+        raise ValueError(f"{run_dir}: {POLICY_FILE} does not match the actor of its config ({first})") from None
+    return cfg, actor.eval()
+
+
 def load_controller(run_dir: Path, deterministic: bool = True, seed: int = 0, device: str | torch.device = "cpu") -> tuple[TrainConfig, AgentController]:
-    cfg, learner, _ = load_learner(run_dir, device=device)
+    cfg, actor = load_actor(run_dir, device=device)
     spec = get_method(cfg.method)
-    return cfg, AgentController(learner.actor, obs_mode=spec.obs_mode, deterministic=deterministic, seed=seed)
+    return cfg, AgentController(actor, obs_mode=spec.obs_mode, deterministic=deterministic, seed=seed)

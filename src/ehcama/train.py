@@ -8,6 +8,7 @@ A run directory holds::
     eval.csv           periodic evaluations (mean action and sampled)
     tb/                TensorBoard events
     checkpoints/       last.pt (written atomically, state dicts only)
+    policy.pt          the trained actor alone (``ehcama.agent.POLICY_FILE``), once training ends
     eval.json, eval.md final evaluation next to the reference policies
     learning_curve.png, swarm.gif, swarm.png
 
@@ -37,7 +38,7 @@ import torch
 from tqdm.auto import tqdm
 
 from ehcama import __version__
-from ehcama.agent import AgentController
+from ehcama.agent import AgentController, export_policy, save_policy
 from ehcama.algos import LEARNERS, Learner, build_learner, get_method
 from ehcama.buffer import GraphReplayBuffer, ReplayBatch
 from ehcama.config import TrainConfig, check_trainable
@@ -483,6 +484,7 @@ class Trainer:
         from ehcama.plots import learning_curve
 
         cfg = self.cfg
+        save_policy(self.run_dir, cfg, self.learner.actor, self.episodes)
         if self._last_eval != self.episodes:  # the learning curve ends at the final policy
             self._periodic_eval(eval_csv, _NullWriter())
         seed = cfg.seed + EVAL_SEED_OFFSET
@@ -539,5 +541,6 @@ def resume(run_dir: Path, progress: bool = True) -> dict[str, Any]:
     run_dir = Path(run_dir)
     cfg = read_run_config(run_dir)
     if (run_dir / "eval.json").is_file():
+        export_policy(run_dir)  # a run finished before runs wrote policy.pt gains it
         return json.loads((run_dir / "eval.json").read_text())
     return Trainer(cfg, run_dir, progress=progress).train(resume=True)

@@ -156,7 +156,7 @@ def test_run_directory_contents(tmp_path):
     Trainer(cfg, tmp_path / "run", progress=False).train()
     run = tmp_path / "run"
     for name in ("config.json", "train.log", "metrics.csv", "eval.csv", "eval.json", "eval.md",
-                 "learning_curve.png", "swarm.gif", "swarm.png", "checkpoints/last.pt"):  # fmt: skip
+                 "learning_curve.png", "swarm.gif", "swarm.png", "checkpoints/last.pt", "policy.pt"):  # fmt: skip
         assert (run / name).is_file(), name
     described = json.loads((run / "config.json").read_text())
     assert described["config"]["method"] == "ehcama" and described["version"]

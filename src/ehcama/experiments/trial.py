@@ -4,7 +4,8 @@ A trial directory holds::
 
     spec.json          the TrialSpec it was last run for
     run/               an ordinary run directory (``ehcama train``'s layout: config, logs,
-                       metrics, checkpoints, eval.json)
+                       metrics, checkpoints, eval.json, policy.pt: the trained actor, which
+                       evaluates the trial at any N once its checkpoints are gone)
     evals/n<N>.json    the policy evaluated on fresh episodes at N UAVs
     result.json        the rows and the learning curve of every evaluation done so far
 
