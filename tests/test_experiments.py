@@ -110,6 +110,10 @@ def test_a_finished_trial_only_runs_the_evaluations_it_lacks(tmp_path, monkeypat
     result = execute_trial(wider, tmp_path / "t")
     assert [r["eval_uavs"] for r in result["rows"]] == [4, 6, 12]
     assert is_finished(wider, tmp_path / "t") and is_finished(first, tmp_path / "t")
+    # a trial that has neither (finished before runs wrote policy.pt) says what to do
+    (tmp_path / "t" / "run" / "policy.pt").unlink()
+    with pytest.raises(ValueError, match=r"holds no trained policy.*cannot be evaluated at 30 UAVs; delete .*t to train it again"):
+        execute_trial(smoke_spec(uavs=(4,), large=(30,)), tmp_path / "t")
 
 
 def test_local_backend_writes_the_result_files_and_skips_finished_trials(tmp_path):

@@ -111,7 +111,14 @@ def _evaluate(spec: TrialSpec, run_dir: Path, uavs: int, episodes: int, device: 
     if is_peer(spec.method):
         cfg, controller, _ = load_peer_controller(run_dir, device=device)
     else:
-        cfg, controller = load_controller(run_dir, deterministic=True, seed=spec.seed, device=device)
+        try:
+            cfg, controller = load_controller(run_dir, deterministic=True, seed=spec.seed, device=device)
+        except ValueError as exc:
+            if "holds no trained policy" not in str(exc):
+                raise
+            # a trial finished before runs wrote policy.pt, whose checkpoints stayed on another
+            # machine: its rows stand, but it cannot be evaluated at a new N without training again
+            raise ValueError(f"{exc}: it cannot be evaluated at {uavs} UAVs; delete {run_dir.parent} to train it again") from None
     scenario = replace(cfg.env, num_uavs=uavs)
     start = time.perf_counter()
     per_episode = trial_episodes(controller, scenario, episodes, spec.seed, device)
