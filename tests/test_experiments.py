@@ -266,10 +266,14 @@ def test_a_failed_trial_is_reported_and_the_others_land(tmp_path, capsys, monkey
     # --no-train writes the tables of the finished trials and trains nothing
     monkeypatch.setattr(runner, "execute_trial", lambda *a, **k: pytest.fail("--no-train trained a trial"))
     (tmp_path / "scalability.md").unlink()
+    (sac_policy := next((tmp_path / "trials").glob("sac-*")) / "run" / "policy.pt").unlink()  # as a trial that predates it
     assert main([*args, "--no-train"]) == 0
     out, err = capsys.readouterr()
     assert "--no-train: the results of the 1 finished trials of 2; 1 not finished, not trained" in out and not err
     assert "| sac | 4 | 4 | 1 |" in (tmp_path / "scalability.md").read_text()
+    assert sac_policy.is_file()  # the driver wrote it from the trial's final checkpoint
+    assert main([*args, "--no-train", "--cpus-per-trial", "0"]) == 2  # options are still checked
+    assert "cpus-per-trial must be a finite number > 0, got 0" in capsys.readouterr().err
     assert main(["experiment", "scalability", "--preset", "smoke", "--methods", "ddpg", "--uavs", "4", "--seeds", "0",
                  "--no-train", "--out", str(tmp_path)]) == 2  # fmt: skip
     assert "--no-train: none of the 1 trials of this scalability has a result in" in capsys.readouterr().err

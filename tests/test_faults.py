@@ -245,8 +245,9 @@ def test_a_grid_on_a_two_node_cluster_survives_a_lost_node_and_a_killed_worker(t
     control.mkdir()
     # Token authentication (Ray's default) with a token of this test's own; a dead node is
     # noticed within seconds rather than the default half minute.
-    env = fault_env(control, RAY_AUTH_TOKEN=secrets.token_hex(32), RAY_health_check_period_ms="500",
-                    RAY_health_check_timeout_ms="500", RAY_health_check_failure_threshold="3")  # fmt: skip
+    # (1 s x 5: a live node on two cores shared with another test worker is not declared dead)
+    env = fault_env(control, RAY_AUTH_TOKEN=secrets.token_hex(32), RAY_health_check_period_ms="1000",
+                    RAY_health_check_timeout_ms="1000", RAY_health_check_failure_threshold="5")  # fmt: skip
     env.pop("RAY_ADDRESS", None)
     cluster = Cluster(env)
     try:

@@ -293,9 +293,21 @@ def test_a_finished_run_keeps_its_policy_without_its_checkpoints(tmp_path, capsy
     shutil.copytree(reference_run, old)
     (old / POLICY_FILE).unlink()
     assert main(["train", "--resume", str(old)]) == 0
+    capsys.readouterr()
     assert torch.equal(*(load_checkpoint(d / POLICY_FILE)["actor"]["head.mu.weight"] for d in (old, reference_run)))
+    # a checkpoint of another attempt (not the final one) is never taken for the finished policy
+    stale = load_checkpoint(reference_run / "checkpoints" / "last.pt")
+    stale["counters"]["episodes"] = 8
+    (run / "checkpoints").mkdir()
+    torch.save(stale, run / "checkpoints" / "last.pt")
+    assert [run_cli(capsys, *args) for args in evaluations] == with_checkpoint  # policy.pt, not the stale checkpoint
+    (run / POLICY_FILE).rename(run / "kept.pt")
+    code, _, err = run_cli(capsys, "evaluate", str(run), "--episodes", "1")
+    assert code == 2 and "checkpoints/last.pt is at 8 episodes but the run finished at 24" in err
+    assert main(["train", "--resume", str(run)]) == 0 and not (run / POLICY_FILE).exists()  # not exported; result stands
+    capsys.readouterr()
+    shutil.rmtree(run / "checkpoints")
     # neither file: one line
-    (run / POLICY_FILE).unlink()
     code, _, err = run_cli(capsys, "evaluate", str(run), "--episodes", "1")
     assert code == 2 and "holds no trained policy" in err and err.count("\n") == 1
     # a policy.pt of another config is refused

@@ -90,40 +90,72 @@ def load_learner(run_dir: Path, checkpoint: str = "last.pt", device: str | torch
 
 POLICY_FILE = "policy.pt"
 """A finished run's trained policy alone: the actor's weights (0.05 to 0.9 MB at d = 64), what
-evaluation and transfer need. Kept where the checkpoints (tens of MB: the replay) are not, such
-as an experiment grid's committed trials, so that a policy outlives the machine that trained it."""
+evaluation and transfer need. Kept where the checkpoints (tens to hundreds of MB: the replay)
+are not, such as an experiment grid's committed trials, so that a policy outlives the machine
+that trained it."""
 
 
 def save_policy(run_dir: Path, cfg: TrainConfig, actor: Actor, episodes: int) -> None:
     """Write ``policy.pt`` (atomically; loaded with ``weights_only=True`` like a checkpoint)."""
-    save_checkpoint(Path(run_dir) / POLICY_FILE,
-                    {"config": cfg.to_dict(), "episodes": episodes, "actor": actor.state_dict()})  # fmt: skip
+    path = Path(run_dir) / POLICY_FILE
+    try:
+        save_checkpoint(path, {"config": cfg.to_dict(), "episodes": episodes, "actor": actor.state_dict()})
+    except OSError as exc:
+        raise ValueError(f"cannot write {path}: {exc.strerror}; the checkpoint is intact, free space and "
+                         f"run `ehcama train --resume {run_dir}`") from None  # fmt: skip
+
+
+def finished_episodes(run_dir: Path) -> int | None:
+    """The training episodes of a finished run (from its ``eval.json``), None while unfinished."""
+    path = Path(run_dir) / "eval.json"
+    if not path.is_file():
+        return None
+    try:
+        return int(json.loads(path.read_text())["train_episodes"])
+    except (OSError, ValueError, KeyError, TypeError) as exc:
+        raise ValueError(f"{path} is unreadable or has no train_episodes ({type(exc).__name__})") from None
+
+
+def _checkpoint_actor(run_dir: Path, device: str | torch.device, finished: int | None) -> tuple[TrainConfig, Actor, int]:
+    """The actor of the last checkpoint; a finished run's checkpoint must be its final one."""
+    cfg, learner, payload = load_learner(run_dir, device=device)
+    episodes = int(payload["counters"]["episodes"])
+    if finished is not None and episodes != finished:
+        raise ValueError(f"{run_dir}: checkpoints/last.pt is at {episodes} episodes but the run finished at {finished} "
+                         "(a checkpoint of another attempt): delete checkpoints/")  # fmt: skip
+    return cfg, learner.actor, episodes
 
 
 def export_policy(run_dir: Path) -> bool:
-    """Write ``policy.pt`` of a finished run from its last checkpoint when it has none (a run
-    trained before runs wrote it); True when it was written."""
+    """Write ``policy.pt`` of a finished run from its final checkpoint when it has none (a run
+    trained before runs wrote it); True when it was written. An unfinished run gets its policy
+    when it ends."""
     run_dir = Path(run_dir)
-    if (run_dir / POLICY_FILE).is_file() or not (run_dir / "checkpoints" / "last.pt").is_file():
+    finished = finished_episodes(run_dir)
+    if finished is None or (run_dir / POLICY_FILE).is_file() or not (run_dir / "checkpoints" / "last.pt").is_file():
         return False
-    cfg, learner, payload = load_learner(run_dir)
-    save_policy(run_dir, cfg, learner.actor, int(payload["counters"]["episodes"]))
+    cfg, actor, episodes = _checkpoint_actor(run_dir, "cpu", finished)
+    save_policy(run_dir, cfg, actor, episodes)
     return True
 
 
 def load_actor(run_dir: Path, device: str | torch.device = "cpu") -> tuple[TrainConfig, Actor]:
-    """Config and trained actor of a run directory: from its last checkpoint when it has one
-    (the newest state), else from ``policy.pt``."""
+    """Config and trained actor of a run directory: a finished run's ``policy.pt``, else its
+    last checkpoint (a run in progress: the newest state; a finished run that predates
+    ``policy.pt``: its final checkpoint)."""
     run_dir = Path(run_dir)
     cfg = read_run_config(run_dir)
-    if (run_dir / "checkpoints" / "last.pt").is_file():
-        _, learner, _ = load_learner(run_dir, device=device)
-        return cfg, learner.actor
-    if not (run_dir / POLICY_FILE).is_file():
-        raise ValueError(f"{run_dir} holds no trained policy: checkpoints/last.pt does not exist, nor {POLICY_FILE}")
-    payload = load_checkpoint(run_dir / POLICY_FILE, map_location=device)
+    finished = finished_episodes(run_dir)
+    policy, checkpoint = run_dir / POLICY_FILE, run_dir / "checkpoints" / "last.pt"
+    if not policy.is_file() or (finished is None and checkpoint.is_file()):
+        if not checkpoint.is_file():
+            raise ValueError(f"{run_dir} holds no trained policy: checkpoints/last.pt does not exist, nor {POLICY_FILE}")
+        return _checkpoint_actor(run_dir, device, finished)[:2]
+    payload = load_checkpoint(policy, map_location=device)
     if payload.get("config") != cfg.to_dict():
         raise ValueError(f"{run_dir}: {POLICY_FILE} was written with a different config than config.json")
+    if finished is not None and payload.get("episodes") != finished:
+        raise ValueError(f"{run_dir}: {POLICY_FILE} is at {payload.get('episodes')} episodes but the run finished at {finished}")
     actor = build_learner(cfg).actor.to(device)
     try:
         actor.load_state_dict(payload["actor"])

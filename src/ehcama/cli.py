@@ -337,8 +337,9 @@ def experiment(experiment: str, preset_name: str, out: Path | None, methods: str
     for path in (*results["paths"].values(), *summary["figures"]):
         click.echo(f"wrote {path}")
     if no_train:
+        partial = f" ({summary['partial']} of them partly evaluated: their rows are in the tables)" if summary["partial"] else ""
         click.echo(f"--no-train: the results of the {summary['skipped']} finished trials of {summary['trials']}; "
-                   f"{len(results['missing'])} not finished, not trained")  # fmt: skip
+                   f"{len(results['missing'])} not finished{partial}, not trained")  # fmt: skip
         if summary["figure_error"]:
             click.echo(f"ehcama: no figure: {summary['figure_error']}", err=True)
         return

@@ -541,6 +541,9 @@ def resume(run_dir: Path, progress: bool = True) -> dict[str, Any]:
     run_dir = Path(run_dir)
     cfg = read_run_config(run_dir)
     if (run_dir / "eval.json").is_file():
-        export_policy(run_dir)  # a run finished before runs wrote policy.pt gains it
+        try:  # a run finished before runs wrote policy.pt gains it; its result stands either way
+            export_policy(run_dir)
+        except ValueError as exc:
+            log.warning("%s: policy.pt not written: %s", run_dir, exc)
         return json.loads((run_dir / "eval.json").read_text())
     return Trainer(cfg, run_dir, progress=progress).train(resume=True)

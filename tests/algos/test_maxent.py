@@ -180,6 +180,7 @@ def test_ehcama_learns_beyond_its_untrained_self_and_random(tmp_path):
         preset("quick"), device="cpu", env=ReconConfig(num_uavs=6), episodes=96, num_envs=8,
         hidden=32, batch_size=64, buffer_capacity=9600, updates_per_timeslot=0.1, warmup_timeslots=800,
         adaptive_alpha=True, eval_every=0, checkpoint_every=0, final_eval_episodes=32, gif=False,
+        threads=1,  # the same run in any process and on any worker count (tests/algos/test_learning.py)
     )  # fmt: skip
     runs = []
     for seed in (0, 1):  # one of two seeds: see SEEDS in tests/algos/test_learning.py

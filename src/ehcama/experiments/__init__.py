@@ -29,7 +29,7 @@ from ehcama.experiments.runner import (
     run_plan,
     trial_dir,
 )
-from ehcama.experiments.trial import execute_trial, read_result
+from ehcama.experiments.trial import backfill_policies, execute_trial, read_result
 
 
 def run_experiment(plan: ExperimentPlan, out: Path, train: bool = True, **options: Any) -> dict[str, Any]:
@@ -42,18 +42,20 @@ def run_experiment(plan: ExperimentPlan, out: Path, train: bool = True, **option
     """
     opts = {"backend": "ray", "cpus_per_trial": 1.0, "gpus_per_trial": 0.0, "address": None, "max_concurrent": 0,
             "verbose": 1, "echo": print, **options}  # fmt: skip
-    if train:
-        check_options(**opts)
-    elif not any(read_result(trial_dir(Path(out), spec)) for spec in plan.trials):
+    check_options(**opts, import_ray=train)  # --no-train: still one line for a bad option
+    if not train and not any(read_result(trial_dir(Path(out), spec)) for spec in plan.trials):
         raise ValueError(f"--no-train: none of the {len(plan.trials)} trials of this {plan.experiment} has a result in {out}")
     with experiment_lock(Path(out)):  # the grid and the result files, by one driver
         if train:
             summary = run_locked(plan, Path(out), **opts)
         else:
             summary = {"trials": len(plan.trials), "skipped": 0, "ran": 0, "errors": [], "wall_s": 0.0}
+        summary["policies"] = backfill_policies(plan, Path(out))
         summary["results"] = write_results(plan, Path(out))
         if not train:
-            summary["skipped"] = len(plan.trials) - len(summary["results"]["missing"])
+            missing = summary["results"]["missing"]
+            summary["skipped"] = len(plan.trials) - len(missing)
+            summary["partial"] = sum(read_result(trial_dir(Path(out), s)) is not None for s in plan.trials if s.key in missing)
         summary["figures"], summary["figure_error"] = [], None
         if summary["results"]["rows"]:
             try:

@@ -240,8 +240,11 @@ def merge_marl_eval(path: Path, new: dict[str, Any]) -> dict[str, Any]:
 
     The entries are merged down to the seed: a seed of an algorithm on a task that ``new`` holds
     replaces the file's (the same trial gives the same entry, a rerun its new one); the file's
-    other entries are kept. A missing or unreadable file counts as empty (the file is derived
-    from the trials: rerunning an experiment brings its entries back).
+    other entries are kept, also those of trials no longer in any plan run here (a variant run
+    with ``--set`` into the same directory and never rerun): delete the file and rerun the
+    directory's experiments with ``--no-train`` to rebuild it from the trials alone. A missing or
+    unreadable file counts as empty (the file is derived from the trials: rerunning an
+    experiment brings its entries back).
     """
     try:
         merged = json.loads(path.read_text())

@@ -135,8 +135,9 @@ def _run_tune(pending: list[TrialSpec], out: Path, name: str, cpus: float, gpus:
 
 
 def check_options(backend: str = "ray", cpus_per_trial: float = 1.0, gpus_per_trial: float = 0.0,
-                  address: str | None = None, **_: Any) -> None:  # fmt: skip
-    """Refuse bad runner options (one line naming the option) before anything is written."""
+                  address: str | None = None, import_ray: bool = True, **_: Any) -> None:  # fmt: skip
+    """Refuse bad runner options (one line naming the option) before anything is written;
+    ``import_ray``: also check that Ray imports, when the backend is Ray and trials will run."""
     if backend not in ("ray", "local"):
         raise ValueError(f"backend must be 'ray' or 'local', got {backend!r}")
     if not (isinstance(cpus_per_trial, int | float) and math.isfinite(cpus_per_trial) and cpus_per_trial > 0):
@@ -145,7 +146,7 @@ def check_options(backend: str = "ray", cpus_per_trial: float = 1.0, gpus_per_tr
         raise ValueError(f"gpus-per-trial must be a finite number >= 0, got {gpus_per_trial!r}")
     if backend == "local" and (address or gpus_per_trial):
         raise ValueError("--backend local runs in this process: --address and --gpus-per-trial need --backend ray")
-    if backend == "ray":
+    if backend == "ray" and import_ray:
         _import_ray()
 
 

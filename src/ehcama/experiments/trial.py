@@ -18,6 +18,7 @@ from __future__ import annotations
 
 import csv
 import json
+import logging
 import time
 from dataclasses import replace
 from pathlib import Path
@@ -32,6 +33,8 @@ from ehcama.experiments.plan import TrialSpec
 from ehcama.io import atomic_write_json
 from ehcama.locks import DirectoryLock
 from ehcama.train import EVAL_SEED_OFFSET, resume, train
+
+log = logging.getLogger("ehcama.experiments")
 
 TRIAL_LOCK_WAIT_S = 120.0
 """How long a trial waits for the process that holds its directory (see :func:`trial_lock`)."""
@@ -192,6 +195,29 @@ def _execute(spec: TrialSpec, trial_dir: Path) -> dict[str, Any]:
     result = {"key": spec.key, "rows": rows, "curve": _curve(spec, run_dir)}
     atomic_write_json(result_path(trial_dir), result)
     return result
+
+
+def backfill_policies(plan: Any, out: Path) -> list[str]:
+    """Write ``policy.pt`` for the plan's finished trials in ``out`` that have their final
+    checkpoint but no policy (trained before runs wrote it), so that the committed small files
+    of a trial keep its policy; returns their keys. A trial held by another process, or whose
+    checkpoint is not its final one, is left as it is (and logged)."""
+    from ehcama.agent import export_policy
+    from ehcama.experiments.runner import trial_dir
+    from ehcama.locks import DirectoryInUse
+
+    written = []
+    for spec in plan.trials:
+        path = trial_dir(out, spec)
+        if is_peer(spec.method) or read_result(path) is None or not (path / "run" / "checkpoints" / "last.pt").is_file():
+            continue
+        try:
+            with trial_lock(path, wait=0):
+                if export_policy(path / "run"):
+                    written.append(spec.key)
+        except (ValueError, DirectoryInUse) as exc:
+            log.warning("%s: policy.pt not written: %s", spec.key, exc)
+    return written
 
 
 def merge_rows(old: list[dict[str, Any]], new: list[dict[str, Any]]) -> list[dict[str, Any]]:
