@@ -75,21 +75,33 @@ def read_run_config(run_dir: Path) -> TrainConfig:
 def load_learner(run_dir: Path, checkpoint: str = "last.pt", device: str | torch.device = "cpu") -> tuple[TrainConfig, Learner, dict[str, Any]]:
     """Config, learner with its trained weights, and the raw checkpoint of a run directory."""
     cfg = read_run_config(run_dir)
-    payload = load_checkpoint(Path(run_dir) / "checkpoints" / checkpoint, map_location=device)
-    if payload.get("config") != cfg.to_dict():
-        raise ValueError(f"{run_dir}: checkpoint {checkpoint} was written with a different config than config.json")
     learner = build_learner(cfg).to(device)
-    try:
-        learner.load_state_dict(payload["learner"])
-    except (RuntimeError, KeyError) as exc:
-        first = str(exc).strip().splitlines()[0]
-        raise ValueError(f"{run_dir}: checkpoint does not match the networks of its config ({first})") from None
+    payload = _load_into(learner, "learner", run_dir, Path(run_dir) / "checkpoints" / checkpoint, f"checkpoint {checkpoint}", cfg, device)
     learner.eval()
     return cfg, learner, payload
 
 
+def _load_into(module: torch.nn.Module, key: str, run_dir: Path, file: Path, what: str, cfg: TrainConfig,
+               device: str | torch.device) -> dict[str, Any]:  # fmt: skip
+    """Load ``payload[key]`` of ``file`` (``what``: the checkpoint or ``policy.pt`` of ``run_dir``,
+    written with ``cfg``) into ``module``; returns the payload. One-line errors."""
+    payload = load_checkpoint(file, map_location=device)
+    if payload.get("config") != cfg.to_dict():
+        raise ValueError(f"{run_dir}: {what} was written with a different config than config.json")
+    try:
+        module.load_state_dict(payload[key])
+    except (RuntimeError, KeyError) as exc:
+        first = str(exc).strip().splitlines()[0]
+        raise ValueError(f"{run_dir}: {what} does not match the networks of its config ({first})") from None
+    return payload
+
+
+class NoTrainedPolicy(ValueError):
+    """A run directory with neither its last checkpoint nor ``policy.pt``."""
+
+
 POLICY_FILE = "policy.pt"
-"""A finished run's trained policy alone: the actor's weights (0.05 to 0.9 MB at d = 64), what
+"""A finished run's trained policy alone: the actor's weights (under 1 MB at d = 64), what
 evaluation and transfer need. Kept where the checkpoints (tens to hundreds of MB: the replay)
 are not, such as an experiment grid's committed trials, so that a policy outlives the machine
 that trained it."""
@@ -149,19 +161,12 @@ def load_actor(run_dir: Path, device: str | torch.device = "cpu") -> tuple[Train
     policy, checkpoint = run_dir / POLICY_FILE, run_dir / "checkpoints" / "last.pt"
     if not policy.is_file() or (finished is None and checkpoint.is_file()):
         if not checkpoint.is_file():
-            raise ValueError(f"{run_dir} holds no trained policy: checkpoints/last.pt does not exist, nor {POLICY_FILE}")
+            raise NoTrainedPolicy(f"{run_dir} holds no trained policy: checkpoints/last.pt does not exist, nor {POLICY_FILE}")
         return _checkpoint_actor(run_dir, device, finished)[:2]
-    payload = load_checkpoint(policy, map_location=device)
-    if payload.get("config") != cfg.to_dict():
-        raise ValueError(f"{run_dir}: {POLICY_FILE} was written with a different config than config.json")
+    actor = build_learner(cfg).actor.to(device)
+    payload = _load_into(actor, "actor", run_dir, policy, POLICY_FILE, cfg, device)
     if finished is not None and payload.get("episodes") != finished:
         raise ValueError(f"{run_dir}: {POLICY_FILE} is at {payload.get('episodes')} episodes but the run finished at {finished}")
-    actor = build_learner(cfg).actor.to(device)
-    try:
-        actor.load_state_dict(payload["actor"])
-    except (RuntimeError, KeyError) as exc:
-        first = str(exc).strip().splitlines()[0]
-        raise ValueError(f"{run_dir}: {POLICY_FILE} does not match the actor of its config ({first})") from None
     return cfg, actor.eval()
 
 

@@ -337,7 +337,7 @@ def experiment(experiment: str, preset_name: str, out: Path | None, methods: str
     for path in (*results["paths"].values(), *summary["figures"]):
         click.echo(f"wrote {path}")
     if no_train:
-        partial = f" ({summary['partial']} of them partly evaluated: their rows are in the tables)" if summary["partial"] else ""
+        partial = f" ({len(results['partial'])} of them partly evaluated: their rows are in the tables)" if results["partial"] else ""
         click.echo(f"--no-train: the results of the {summary['skipped']} finished trials of {summary['trials']}; "
                    f"{len(results['missing'])} not finished{partial}, not trained")  # fmt: skip
         if summary["figure_error"]:

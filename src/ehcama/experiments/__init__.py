@@ -53,9 +53,7 @@ def run_experiment(plan: ExperimentPlan, out: Path, train: bool = True, **option
         summary["policies"] = backfill_policies(plan, Path(out))
         summary["results"] = write_results(plan, Path(out))
         if not train:
-            missing = summary["results"]["missing"]
-            summary["skipped"] = len(plan.trials) - len(missing)
-            summary["partial"] = sum(read_result(trial_dir(Path(out), s)) is not None for s in plan.trials if s.key in missing)
+            summary["skipped"] = len(plan.trials) - len(summary["results"]["missing"])
         summary["figures"], summary["figure_error"] = [], None
         if summary["results"]["rows"]:
             try:

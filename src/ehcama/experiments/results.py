@@ -38,14 +38,17 @@ from ehcama.stats import bootstrap_ci
 TABLE_METRICS: tuple[str, ...] = ("cfe", "coverage", "fairness", "energy", "return")
 
 
-def collect(plan: ExperimentPlan, out: Path) -> tuple[list[dict[str, Any]], list[dict[str, Any]], list[str]]:
-    """(rows, curve rows, keys of the trials without every evaluation the plan asks) of the
-    plan's trials in ``out``; the rows of incomplete trials are still returned."""
-    rows, curves, missing = [], [], []
+def collect(plan: ExperimentPlan, out: Path) -> tuple[list[dict[str, Any]], list[dict[str, Any]], list[str], list[str]]:
+    """(rows, curve rows, keys of the trials without every evaluation the plan asks, keys of
+    those among them with some rows) of the plan's trials in ``out``; the rows of incomplete
+    trials are still returned."""
+    rows, curves, missing, partial = [], [], [], []
     for spec in plan.trials:
         result = read_result(trial_dir(out, spec))
         if not is_finished(spec, trial_dir(out, spec)):
             missing.append(spec.key)
+            if result is not None:
+                partial.append(spec.key)
         if result is None:
             continue
         wanted = set(spec.evals)
@@ -53,7 +56,7 @@ def collect(plan: ExperimentPlan, out: Path) -> tuple[list[dict[str, Any]], list
         curves += result.get("curve", [])
     rows.sort(key=lambda r: (plan.methods.index(r["method"]), int(r["trained_uavs"]), int(r["eval_uavs"]), int(r["seed"])))
     curves.sort(key=lambda r: (plan.methods.index(r["method"]), int(r["seed"]), int(r["episode"])))
-    return rows, curves, missing
+    return rows, curves, missing, partial
 
 
 def _csv(rows: list[dict[str, Any]], fields: tuple[str, ...]) -> str:
@@ -145,7 +148,7 @@ def markdown(plan: ExperimentPlan, rows: list[dict[str, Any]], curves: list[dict
 
 def write_results(plan: ExperimentPlan, out: Path) -> dict[str, Any]:
     """Write the CSV (and curves) and the Markdown table of ``plan`` from its trial directories."""
-    rows, curves, missing = collect(plan, out)
+    rows, curves, missing, partial = collect(plan, out)
     out = Path(out)
     paths = {"csv": out / f"{plan.experiment}.csv", "md": out / f"{plan.experiment}.md"}
     write_result_file(paths["csv"], _csv(rows, ROW_FIELDS))
@@ -160,7 +163,7 @@ def write_results(plan: ExperimentPlan, out: Path) -> dict[str, Any]:
     paths["marl_eval"] = out / "marl_eval.json"
     merged = merge_marl_eval(paths["marl_eval"], marl_eval(plan, rows, values))
     write_result_file(paths["marl_eval"], json.dumps(merged, indent=2, sort_keys=True) + "\n")
-    return {"rows": len(rows), "missing": missing, "paths": paths}
+    return {"rows": len(rows), "missing": missing, "partial": partial, "paths": paths}
 
 
 def write_result_file(path: Path, text: str) -> None:

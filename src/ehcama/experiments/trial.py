@@ -108,7 +108,7 @@ def trial_episodes(policy: Any, scenario: Any, episodes: int, seed: int, device:
 
 
 def _evaluate(spec: TrialSpec, run_dir: Path, uavs: int, episodes: int, device: torch.device) -> dict[str, Any]:
-    from ehcama.agent import load_controller
+    from ehcama.agent import NoTrainedPolicy, load_controller
 
     controller: Any
     if is_peer(spec.method):
@@ -116,9 +116,7 @@ def _evaluate(spec: TrialSpec, run_dir: Path, uavs: int, episodes: int, device: 
     else:
         try:
             cfg, controller = load_controller(run_dir, deterministic=True, seed=spec.seed, device=device)
-        except ValueError as exc:
-            if "holds no trained policy" not in str(exc):
-                raise
+        except NoTrainedPolicy as exc:
             # a trial finished before runs wrote policy.pt, whose checkpoints stayed on another
             # machine: its rows stand, but it cannot be evaluated at a new N without training again
             raise ValueError(f"{exc}: it cannot be evaluated at {uavs} UAVs; delete {run_dir.parent} to train it again") from None
@@ -202,18 +200,19 @@ def backfill_policies(plan: Any, out: Path) -> list[str]:
     checkpoint but no policy (trained before runs wrote it), so that the committed small files
     of a trial keep its policy; returns their keys. A trial held by another process, or whose
     checkpoint is not its final one, is left as it is (and logged)."""
-    from ehcama.agent import export_policy
+    from ehcama.agent import POLICY_FILE, export_policy
     from ehcama.experiments.runner import trial_dir
     from ehcama.locks import DirectoryInUse
 
     written = []
     for spec in plan.trials:
         path = trial_dir(out, spec)
-        if is_peer(spec.method) or read_result(path) is None or not (path / "run" / "checkpoints" / "last.pt").is_file():
-            continue
+        run = path / "run"
+        if is_peer(spec.method) or (run / POLICY_FILE).is_file() or not (run / "checkpoints" / "last.pt").is_file():
+            continue  # (export_policy checks the rest: finished, final checkpoint)
         try:
             with trial_lock(path, wait=0):
-                if export_policy(path / "run"):
+                if export_policy(run):
                     written.append(spec.key)
         except (ValueError, DirectoryInUse) as exc:
             log.warning("%s: policy.pt not written: %s", spec.key, exc)
