@@ -100,7 +100,8 @@ def measure(method: str, hidden: int, fill: str, device: torch.device, repeats: 
     from ehcama.config import preset
     from ehcama.train import Trainer
 
-    cfg = replace(preset("quick", method=method), hidden=hidden, device=str(device), buffer_capacity=2 * 16 * EPISODE)
+    cfg = replace(preset("quick", method=method), hidden=hidden, device=str(device), buffer_capacity=2 * 16 * EPISODE,
+                  threads=torch.get_num_threads())  # the --threads asked for (a config's 0 now means one)
     a = torch.randn(2048, 2048, device=device)
     b = torch.randn(2048, 2048, device=device)
     with tempfile.TemporaryDirectory() as tmp:

@@ -428,6 +428,7 @@ BAD_CLI = [
     (["evaluate"], "give a run directory or --policy"),
     (["evaluate", "no-such-run"], "is not a run directory"),
     (["evaluate", "--policy", "hover", "--seed", "-2"], "--seed must be an integer >= 0"),
+    (["evaluate", "--policy", "hover", "--threads", "-1"], "--threads must be an integer >= 0"),
     (["evaluate", "--policy", "hover", "--pois", "0"], "--pois must be an integer >= 1"),
     (["evaluate", "--policy", "greedy"], "--policy must be one of random, hover, heuristic"),
     (["render", "--policy", "hover", "--fps", "0"], "--fps must be an integer >= 1"),
@@ -503,3 +504,26 @@ def test_the_same_seed_gives_the_same_run_in_another_process(tmp_path, capsys, m
     assert proc.returncode == 0, proc.stderr[-500:]
     assert results(there) == results(here)
     assert rows(there / "metrics.csv") == rows(here / "metrics.csv")
+
+
+def test_a_run_uses_one_thread_unless_told_and_a_trial_keeps_its_cpus(tmp_path, monkeypatch):
+    """Two or more torch threads round differently from process to process (``use_threads``), so
+    a config's ``threads=0`` means one; a trial trains with the threads its runner gave it."""
+    from ehcama.experiments import trial as trial_module
+    from ehcama.experiments.plan import make_plan
+
+    cfg = replace(preset("smoke"), device="cpu")
+    before = torch.get_num_threads()
+    try:
+        for threads, given, expected in ((0, None, 1), (2, None, 2), (0, 2, 2), (2, 1, 1)):
+            torch.set_num_threads(3)
+            Trainer(replace(cfg, threads=threads), tmp_path / f"run-{threads}-{given}", progress=False, threads=given)
+            assert torch.get_num_threads() == expected, (threads, given)
+        seen = []
+        monkeypatch.setattr(trial_module, "train", lambda cfg, run_dir, progress, threads: seen.append(threads) or {})
+        spec = make_plan("scalability", "smoke", methods=("ehcama",), uavs=(3,), seeds=(0,)).trials[0]
+        torch.set_num_threads(2)
+        trial_module._train(spec, tmp_path / "trial" / "run")
+        assert seen == [2] and spec.config["threads"] == 0
+    finally:
+        torch.set_num_threads(before)

@@ -116,17 +116,23 @@ _POLICY = click.option("--policy", default=None, help="Reference policy: random,
 @click.option("--episodes", default=100, show_default=True, help="Fresh evaluation episodes.")
 @click.option("--seed", default=0, show_default=True, help="Seed of the evaluation environments.")
 @click.option("--json", "as_json", is_flag=True, help="Print one JSON object instead of a table.")
+@click.option("--threads", default=0, show_default=True,
+              help="torch threads (0: one, so that the numbers repeat exactly; more are faster and equal up to rounding).")
 def evaluate(
-    run_dir: Path | None, policy: str | None, uavs: int | None, pois: int | None, episodes: int, seed: int, as_json: bool
+    run_dir: Path | None, policy: str | None, uavs: int | None, pois: int | None, episodes: int, seed: int, as_json: bool,
+    threads: int,
 ) -> None:
     """Coverage, fairness, energy, CFE and return with 95% intervals.
 
     Give a run directory (a trained policy, mean action) or --policy (a reference policy).
     """
     from ehcama.evaluation import evaluate_controller
+    from ehcama.train import use_threads
 
     _positive("--episodes", episodes)
     _nonnegative("--seed", seed)
+    _nonnegative("--threads", threads)
+    use_threads(threads)
     controller, config, name = _resolve_controller(run_dir, policy, uavs, pois, seed)
     summary = evaluate_controller(controller, config, episodes, seed=seed)
     if as_json:
@@ -147,9 +153,11 @@ def render(run_dir: Path | None, policy: str | None, uavs: int | None, out: Path
     """An animated GIF of one episode (and a PNG of its last frame). Headless."""
     from ehcama.envs.recon import ReconEnv
     from ehcama.envs.render import record_episode, save_gif, save_png
+    from ehcama.train import use_threads
 
     _nonnegative("--seed", seed)
     _positive("--fps", fps)
+    use_threads(0)
     if out.suffix.lower() != ".gif":
         _fail(f"--out must end in .gif, got {str(out)!r}")
     if not out.parent.exists():

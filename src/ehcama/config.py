@@ -109,7 +109,8 @@ class TrainConfig:
     """Checkpoints hold the replay buffer, so that a resumed run continues exactly; False keeps
     them small and a resumed run refills its replay."""
     threads: int = 0
-    """torch intra-op threads (0: torch's default)."""
+    """torch intra-op threads (0: one, so that a seed gives the same run on the CPU; more are
+    faster and reproduce only up to rounding, see ``ehcama.train.use_threads``)."""
     gif: bool = True
     """Render a GIF of the trained swarm at the end of the run."""
 

@@ -56,6 +56,19 @@ log = logging.getLogger("ehcama.train")
 
 RUN_IN_USE_ADVICE = "another ehcama writes it; nothing was changed (`ehcama evaluate DIR` can read it meanwhile)"
 
+def use_threads(threads: int) -> None:
+    """Set torch's intra-op threads to ``threads``, or to one when it is 0 (the default of
+    ``TrainConfig.threads``, of ``ehcama evaluate`` and of ``ehcama render``).
+
+    One thread is the default because the same seed must give the same numbers on the CPU, and
+    with two or more threads it does not: in a fresh process the first pass through the
+    attention's edge softmax now and then rounds differently from later ones (measured in 1 to 3
+    of 8 processes with 2 threads, never with one), so two runs of one seed drift apart within
+    their first hundred updates. More threads are faster on a machine with cores to spare; a run
+    then reproduces only up to rounding."""
+    torch.set_num_threads(threads if threads > 0 else 1)
+
+
 EVAL_SEED_OFFSET = 1_000_003
 """Evaluation environments use ``seed + EVAL_SEED_OFFSET``: never the training episodes."""
 
@@ -108,9 +121,12 @@ class Trainer:
         cfg: the resolved configuration.
         run_dir: the run directory (created; must not hold another run).
         progress: show a progress bar with ETA and the latest CFE and return.
+        threads: torch's intra-op threads in this process (default ``cfg.threads``; see
+            :func:`use_threads`). An experiment trial passes its CPUs here, so that they are
+            not part of the run's config and a trial is the same trial on any machine.
     """
 
-    def __init__(self, cfg: TrainConfig, run_dir: Path, progress: bool = True) -> None:
+    def __init__(self, cfg: TrainConfig, run_dir: Path, progress: bool = True, threads: int | None = None) -> None:
         self.spec = get_method(cfg.method)
         check_trainable(cfg, off_policy=is_off_policy(cfg.method))
         self.cfg = cfg
@@ -118,8 +134,7 @@ class Trainer:
         self._lock = DirectoryLock(self.run_dir, "run directory", advice=RUN_IN_USE_ADVICE)
         self.progress = progress
         self.device = resolve_device(cfg.device)
-        if cfg.threads:
-            torch.set_num_threads(cfg.threads)
+        use_threads(cfg.threads if threads is None else threads)
         torch.manual_seed(cfg.seed)
         self.env = ReconEnv(cfg.env, num_envs=cfg.num_envs, device=self.device, seed=cfg.seed, obs_mode=self.spec.obs_mode)
         self.learner: Learner = build_learner(cfg).to(self.device)
@@ -528,12 +543,12 @@ def results_markdown(rows: dict[str, dict[str, dict[str, float]]], episodes: int
     return f"{uavs} UAVs, {episodes} evaluation episodes each (mean [95% bootstrap interval])\n\n" + head + "\n".join(lines) + "\n"
 
 
-def train(cfg: TrainConfig, run_dir: Path, progress: bool = True) -> dict[str, Any]:
-    """Train ``cfg`` into ``run_dir`` and return its final evaluation."""
-    return Trainer(cfg, run_dir, progress=progress).train()
+def train(cfg: TrainConfig, run_dir: Path, progress: bool = True, threads: int | None = None) -> dict[str, Any]:
+    """Train ``cfg`` into ``run_dir`` and return its final evaluation (``threads``: see :class:`Trainer`)."""
+    return Trainer(cfg, run_dir, progress=progress, threads=threads).train()
 
 
-def resume(run_dir: Path, progress: bool = True) -> dict[str, Any]:
+def resume(run_dir: Path, progress: bool = True, threads: int | None = None) -> dict[str, Any]:
     """Continue the run in ``run_dir`` from its last checkpoint (or start it over when it was
     killed before the first one); returns its final evaluation."""
     from ehcama.agent import read_run_config
@@ -546,4 +561,4 @@ def resume(run_dir: Path, progress: bool = True) -> dict[str, Any]:
         except ValueError as exc:
             log.warning("%s: policy.pt not written: %s", run_dir, exc)
         return json.loads((run_dir / "eval.json").read_text())
-    return Trainer(cfg, run_dir, progress=progress).train(resume=True)
+    return Trainer(cfg, run_dir, progress=progress, threads=threads).train(resume=True)

@@ -80,9 +80,10 @@ def _train(spec: TrialSpec, run_dir: Path) -> dict[str, Any]:
     """Train the run, resume it from its last checkpoint, or reuse it when it is finished."""
     if is_peer(spec.method):
         return train_peer(spec.method, spec.config, run_dir)
+    threads = torch.get_num_threads()  # the trial's (execute_trial), not the config's default of one
     if (run_dir / "config.json").is_file():
-        return resume(run_dir, progress=False)
-    return train(spec.train_config(), run_dir, progress=False)
+        return resume(run_dir, progress=False, threads=threads)
+    return train(spec.train_config(), run_dir, progress=False, threads=threads)
 
 
 def _curve(spec: TrialSpec, run_dir: Path) -> list[dict[str, Any]]:
