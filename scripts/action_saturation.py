@@ -15,7 +15,7 @@ import torch
 from ehcama.agent import load_controller
 from ehcama.algos import get_method
 from ehcama.envs import ReconEnv
-from ehcama.train import EVAL_SEED_OFFSET
+from ehcama.train import EVAL_SEED_OFFSET, use_threads
 
 
 def saturation(run_dir: Path, envs: int, timeslots: int) -> float:
@@ -36,6 +36,7 @@ def main() -> None:
     parser.add_argument("--envs", type=int, default=8)
     parser.add_argument("--timeslots", type=int, default=50)
     args = parser.parse_args()
+    use_threads(0)  # one thread: the same numbers in every process
     for path in args.dirs:
         run_dir = path / "run" if (path / "run" / "config.json").is_file() else path
         print(f"{path}: {saturation(run_dir, args.envs, args.timeslots):.1%} of action components at |a| > 0.999")

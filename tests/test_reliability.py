@@ -508,7 +508,8 @@ def test_the_same_seed_gives_the_same_run_in_another_process(tmp_path, capsys, m
 
 def test_a_run_uses_one_thread_unless_told_and_a_trial_keeps_its_cpus(tmp_path, monkeypatch):
     """Two or more torch threads round differently from process to process (``use_threads``), so
-    a config's ``threads=0`` means one; a trial trains with the threads its runner gave it."""
+    a config's ``threads=0`` means one; a trial trains (and resumes) with the threads its config
+    asks for, else those its runner gave it, and the thread count stays out of trial keys."""
     from ehcama.experiments import trial as trial_module
     from ehcama.experiments.plan import make_plan
 
@@ -520,10 +521,20 @@ def test_a_run_uses_one_thread_unless_told_and_a_trial_keeps_its_cpus(tmp_path, 
             Trainer(replace(cfg, threads=threads), tmp_path / f"run-{threads}-{given}", progress=False, threads=given)
             assert torch.get_num_threads() == expected, (threads, given)
         seen = []
-        monkeypatch.setattr(trial_module, "train", lambda cfg, run_dir, progress, threads: seen.append(threads) or {})
-        spec = make_plan("scalability", "smoke", methods=("ehcama",), uavs=(3,), seeds=(0,)).trials[0]
-        torch.set_num_threads(2)
-        trial_module._train(spec, tmp_path / "trial" / "run")
-        assert seen == [2] and spec.config["threads"] == 0
+        record = lambda *args, threads, **kwargs: seen.append(threads) or {}  # noqa: E731
+        monkeypatch.setattr(trial_module, "train", record)
+        monkeypatch.setattr(trial_module, "resume", record)
+        plain, asked = (make_plan("scalability", "smoke", methods=("ehcama",), uavs=(3,), seeds=(0,), overrides=o).trials[0]
+                        for o in (None, {"threads": 3}))  # fmt: skip
+        torch.set_num_threads(2)  # as execute_trial sets the runner's CPUs
+        trial_module._train(plain, tmp_path / "plain" / "run")
+        trial_module._train(asked, tmp_path / "asked" / "run")
+        (tmp_path / "resumed" / "run").mkdir(parents=True)
+        (tmp_path / "resumed" / "run" / "config.json").write_text("{}")
+        trial_module._train(plain, tmp_path / "resumed" / "run")
+        assert seen == [2, 3, 2]
+        # the committed converged trials keep their keys
+        spec = make_plan("scalability", "converged", methods=("ehcama",), uavs=(20,), seeds=(0,)).trials[0]
+        assert spec.key == "ehcama-n20-s0-5142577b"
     finally:
         torch.set_num_threads(before)

@@ -327,6 +327,9 @@ def experiment(experiment: str, preset_name: str, out: Path | None, methods: str
                gpus_per_trial: float, address: str | None, max_concurrent: int, backend: str, no_train: bool) -> None:  # fmt: skip
     """Run one of the paper's experiments and write its results CSV, Markdown table and figure."""
     from ehcama.experiments import make_plan, run_experiment
+    from ehcama.train import use_threads
+
+    use_threads(0)  # the driver's own evaluations (the reference policies' rows); trials set their own
 
     _nonnegative("--max-concurrent", max_concurrent)
     plan = make_plan(

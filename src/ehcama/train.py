@@ -56,6 +56,7 @@ log = logging.getLogger("ehcama.train")
 
 RUN_IN_USE_ADVICE = "another ehcama writes it; nothing was changed (`ehcama evaluate DIR` can read it meanwhile)"
 
+
 def use_threads(threads: int) -> None:
     """Set torch's intra-op threads to ``threads``, or to one when it is 0 (the default of
     ``TrainConfig.threads``, of ``ehcama evaluate`` and of ``ehcama render``).

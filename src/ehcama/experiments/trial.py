@@ -32,7 +32,7 @@ from ehcama.experiments.peers import is_peer, load_peer_controller, train_peer
 from ehcama.experiments.plan import TrialSpec
 from ehcama.io import atomic_write_json
 from ehcama.locks import DirectoryLock
-from ehcama.train import EVAL_SEED_OFFSET, resume, train
+from ehcama.train import EVAL_SEED_OFFSET, resume, train, use_threads
 
 log = logging.getLogger("ehcama.experiments")
 
@@ -80,7 +80,8 @@ def _train(spec: TrialSpec, run_dir: Path) -> dict[str, Any]:
     """Train the run, resume it from its last checkpoint, or reuse it when it is finished."""
     if is_peer(spec.method):
         return train_peer(spec.method, spec.config, run_dir)
-    threads = torch.get_num_threads()  # the trial's (execute_trial), not the config's default of one
+    # a thread count the config asks for (--set threads=N), else the trial's (execute_trial's)
+    threads = spec.train_config().threads or torch.get_num_threads()
     if (run_dir / "config.json").is_file():
         return resume(run_dir, progress=False, threads=threads)
     return train(spec.train_config(), run_dir, progress=False, threads=threads)
@@ -133,8 +134,9 @@ def execute_trial(spec: TrialSpec, trial_dir: Path, threads: int = 0, wait: floa
     """Run what is missing of ``spec`` in ``trial_dir`` and return its result (also written to
     ``result.json``): ``{"key", "rows": [ROW_FIELDS dicts], "curve": [CURVE_FIELDS dicts]}``.
 
-    ``threads`` (0: leave as is) sets torch's intra-op threads for the trial and restores them
-    after, so that a trial run in the caller's process leaves its numerics unchanged. The trial
+    ``threads`` sets torch's intra-op threads for the trial (0: one, see
+    :func:`ehcama.train.use_threads`) and restores them after, so that a trial run in the
+    caller's process leaves its numerics unchanged. The trial
     directory's lock is held throughout (see :func:`trial_lock`; ``wait`` seconds to get it), and
     the run's own lock while it trains, both in the process that runs the trial."""
     trial_dir = Path(trial_dir)
@@ -143,8 +145,7 @@ def execute_trial(spec: TrialSpec, trial_dir: Path, threads: int = 0, wait: floa
     except OSError as exc:
         raise ValueError(f"cannot write the trial directory {trial_dir}: {exc.strerror}") from None
     previous = torch.get_num_threads()
-    if threads:
-        torch.set_num_threads(threads)
+    use_threads(threads)
     try:
         with trial_lock(trial_dir, wait):
             return _execute(spec, trial_dir)
