@@ -11,13 +11,13 @@ of a group are its seeds (one row each at ``--uavs``), paired with B's by seed.
 from __future__ import annotations
 
 import argparse
-import json
 import sys
 from pathlib import Path
 
 import numpy as np
 
 from ehcama.experiments.rlstats import improvement_probabilities, iqm_intervals
+from ehcama.experiments.trial import read_result
 
 METRICS = ("cfe", "return")
 
@@ -26,8 +26,8 @@ def scores(dirs: list[Path], uavs: int) -> tuple[dict[int, dict[str, list[float]
     """``{seed: {metric: per-episode values}}`` of the trials' rows evaluated at ``uavs``."""
     by_seed, methods = {}, set()
     for trial in dirs:
-        result = json.loads((trial / "result.json").read_text())
-        rows = [r for r in result["rows"] if r["eval_uavs"] == uavs and "per_episode" in r]
+        result = read_result(trial)
+        rows = [r for r in (result or {"rows": []})["rows"] if r["eval_uavs"] == uavs and "per_episode" in r]
         if not rows:
             sys.exit(f"compare_trials: {trial} has no per-episode row at N = {uavs}")
         by_seed[rows[0]["seed"]] = rows[0]["per_episode"]

@@ -59,14 +59,15 @@ RUN_IN_USE_ADVICE = "another ehcama writes it; nothing was changed (`ehcama eval
 
 def use_threads(threads: int) -> None:
     """Set torch's intra-op threads to ``threads``, or to one when it is 0 (the default of
-    ``TrainConfig.threads``, of ``ehcama evaluate`` and of ``ehcama render``).
+    ``TrainConfig.threads``, of ``ehcama evaluate``, ``ehcama render``, an experiment's driver
+    and its trials).
 
     One thread is the default because the same seed must give the same numbers on the CPU, and
-    with two or more threads it does not: in a fresh process the first pass through the
-    attention's edge softmax now and then rounds differently from later ones (measured in 1 to 3
-    of 8 processes with 2 threads, never with one), so two runs of one seed drift apart within
-    their first hundred updates. More threads are faster on a machine with cores to spare; a run
-    then reproduces only up to rounding."""
+    with two or more threads it does not: in some fresh processes the first pass through the
+    attention's edge softmax rounds differently from later ones (never with one thread), so two
+    runs of one seed drift apart within their first hundred updates (README, Reliability). More
+    threads are faster on a machine with cores to spare; a run then reproduces only up to
+    rounding."""
     torch.set_num_threads(threads if threads > 0 else 1)
 
 
