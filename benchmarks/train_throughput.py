@@ -23,6 +23,9 @@ UAVs and of PoIs each UAV observes per stored timeslot (itself included among th
 update's cost grows with it in the graph methods (the relative-position encoders work on the
 observation graph's edge list). FLOPs of one update come from
 ``torch.utils.flop_counter.FlopCounterMode`` (matmuls and attention, forward and backward).
+``mm / matmul`` is the time an update spends inside its matrix-product kernels (profiled: their
+own time, forward and backward, mean of 3 updates) over the reference matmul: the floor of
+``update / matmul`` for eager code that computes the same products with the same kernels.
 
 Before and after: with ``--baseline REV`` (default: the revision before the update was made
 cheaper) each measurement runs twice, in two subprocesses started one after the other, one
@@ -56,6 +59,8 @@ BASELINE = "8439a0d"
 """The last revision before the update was made cheaper (issue 13)."""
 PAPER_RATIO = 0.04
 FILLS = ("untrained", "random", "heuristic")
+MATMUL_OPS = frozenset({"aten::mm", "aten::addmm", "aten::bmm", "aten::baddbmm", "aten::addbmm"})
+"""The matrix-product kernels whose own time (profiled) is an update's floor (see ``matmul_floor``)."""
 EPISODE = 100
 """Timeslots of one episode (the environment's default horizon)."""
 
@@ -93,6 +98,25 @@ def forced_actions(trainer: Any, name: str) -> None:
         return action, torch.atanh(action.clamp(-1 + 1e-6, 1 - 1e-6)), new_hidden
 
     learner.collect_rollout = collect_rollout
+
+
+def matmul_floor(update: Any, device: torch.device, repeats: int = 3) -> float:
+    """Seconds per update spent inside matrix-product kernels (``MATMUL_OPS``, their own time in
+    ``torch.profiler``, forward and backward), the mean over ``repeats`` profiled updates.
+
+    However the rest of an update is fused or removed, an eager update costs at least this much
+    without fewer FLOPs or faster kernels, so ``floor / matmul`` bounds ``update / matmul`` from below.
+    """
+    from torch.profiler import ProfilerActivity, profile
+
+    activities = [ProfilerActivity.CPU] + ([ProfilerActivity.CUDA] if device.type == "cuda" else [])
+    with profile(activities=activities) as prof:
+        for _ in range(repeats):
+            update()
+        _sync(device)
+    attr = "self_device_time_total" if device.type == "cuda" else "self_cpu_time_total"
+    micros = sum(getattr(event, attr) for event in prof.key_averages() if event.key in MATMUL_OPS)
+    return micros * 1e-6 / repeats
 
 
 def measure(method: str, hidden: int, fill: str, device: torch.device, repeats: int, flops: bool) -> dict[str, float]:
@@ -140,6 +164,7 @@ def measure(method: str, hidden: int, fill: str, device: torch.device, repeats: 
             t_matmul.append(_timed(lambda: a @ b, device))
             t_update.append(_timed(update, device))
             ratios.append(t_update[-1] / t_matmul[-1])
+        t_floor = matmul_floor(update, device)
         total_flops = float("nan")
         if flops:
             from torch.utils.flop_counter import FlopCounterMode
@@ -157,6 +182,7 @@ def measure(method: str, hidden: int, fill: str, device: torch.device, repeats: 
         "update_ms": t_up * 1e3,
         "matmul_ms": statistics.median(t_matmul) * 1e3,
         "update_over_matmul": statistics.median(ratios),
+        "floor_over_matmul": t_floor / statistics.median(t_matmul),
         "ratio": ratio,
         "slots_per_s": 1 / (per_slot + ratio * t_up),
         "gflop_per_update": total_flops / 1e9,
@@ -211,7 +237,7 @@ def main() -> None:
     print(f"device {device}, torch {torch.__version__}, threads {torch.get_num_threads()}, "
           f"baseline {args.baseline}; medians of {args.repeats} repeats; edges: UAVs / PoIs observed per UAV and timeslot")  # fmt: skip
     print(f"{'method':<10} {'d':>4} {'fill':<10} {'edges':>11} {'code':<9} {'collect ms':>10} {'update ms':>10} "
-          f"{'matmul ms':>10} {'upd/matmul':>10} {'slots/s':>8} {'GFLOP/upd':>10}")  # fmt: skip
+          f"{'matmul ms':>10} {'upd/matmul':>10} {'mm/matmul':>9} {'slots/s':>8} {'GFLOP/upd':>10}")  # fmt: skip
     with tempfile.TemporaryDirectory() as tmp:
         versions: list[tuple[str, Path | None]] = [("current", None)]
         if args.baseline != "none":
@@ -225,6 +251,7 @@ def main() -> None:
                         edges = "-" if r["edges_uav"] != r["edges_uav"] else f"{r['edges_uav']:.1f} / {r['edges_poi']:.1f}"
                         print(f"{method:<10} {hidden:>4} {fill:<10} {edges:>11} {name:<9} {r['collect_ms']:>10.1f} "
                               f"{r['update_ms']:>10.1f} {r['matmul_ms']:>10.1f} {r['update_over_matmul']:>10.2f} "
+                              f"{r['floor_over_matmul']:>9.2f} "
                               f"{r['slots_per_s']:>8.0f} {r['gflop_per_update']:>10.2f}", flush=True)  # fmt: skip
 
 
