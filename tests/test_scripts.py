@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import shutil
 import subprocess
 import sys
 from pathlib import Path
@@ -42,3 +43,44 @@ def test_compare_trials_pairs_seeds_and_says_which_group_is_ahead(tmp_path):
 def test_compare_trials_refuses_missing_groups(tmp_path, args, message):
     proc = _compare(*[str(tmp_path / x) if x == "A" else x for x in args])
     assert proc.returncode != 0 and message in proc.stderr
+
+
+def _restore(*args: str) -> subprocess.CompletedProcess[str]:
+    return subprocess.run([sys.executable, str(ROOT / "scripts" / "restore_policies.py"), *args],
+                          capture_output=True, text=True, timeout=120)  # fmt: skip
+
+
+def test_restore_policies_takes_the_policy_of_a_retrained_copy_only_when_it_is_the_same_run(tmp_path):
+    from ehcama.experiments.plan import make_plan
+    from ehcama.experiments.trial import execute_trial, is_finished
+
+    spec = make_plan("scalability", "smoke", methods=("ehcama",), uavs=(4,)).trials[0]
+    kept, copy = tmp_path / "out" / "trials" / spec.key, tmp_path / "scratch" / "trials" / spec.key
+    execute_trial(spec, kept)
+    # as a trial finished before runs wrote policy.pt, whose checkpoints are gone
+    (kept / "run" / "policy.pt").unlink()
+    shutil.rmtree(kept / "run" / "checkpoints")
+    wider = make_plan("transfer", "smoke", methods=("ehcama",), uavs=(4,), large=(6,)).trials[0]
+    assert wider.key == spec.key
+    with pytest.raises(ValueError, match="holds no trained policy"):
+        execute_trial(wider, kept)
+    # a copy that is not the same run (one logged loss changed) gives nothing
+    execute_trial(spec, copy)
+    metrics = (copy / "run" / "metrics.csv").read_text().splitlines()
+    header, row = metrics[0].split(","), metrics[2].split(",")
+    row[header.index("loss_critic")] = "1.5"
+    (copy / "run" / "metrics.csv").write_text("\n".join([*metrics[:2], ",".join(row), *metrics[3:]]) + "\n")
+    proc = _restore(str(tmp_path / "scratch"), str(tmp_path / "out"))
+    assert proc.returncode == 1 and f"{spec.key}: NOT restored, the copy differs in run/metrics.csv row 2" in proc.stdout
+    assert not (kept / "run" / "policy.pt").exists()
+    # a retrain of the same trial is the same run (one thread): its policy is taken
+    shutil.rmtree(copy)
+    execute_trial(spec, copy)
+    proc = _restore(str(tmp_path / "scratch"), str(tmp_path / "out"))
+    assert proc.returncode == 0 and f"{spec.key}: policy.pt restored" in proc.stdout, proc.stdout + proc.stderr
+    assert (kept / "run" / "policy.pt").read_bytes() == (copy / "run" / "policy.pt").read_bytes()
+    assert execute_trial(wider, kept)["rows"][1]["eval_uavs"] == 6 and is_finished(wider, kept)
+    # nothing left to restore; a directory that is no experiment's is refused in one line
+    assert _restore(str(tmp_path / "scratch"), str(tmp_path / "out")).stdout == ""
+    proc = _restore(str(tmp_path / "nowhere"), str(tmp_path / "out"))
+    assert proc.returncode == 1 and proc.stderr.strip().endswith("has no trials/ directory (give an experiment's --out)")
