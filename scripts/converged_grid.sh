@@ -15,6 +15,7 @@ run scalability --out "$out" --uavs 20 --methods sac --seeds 0,1,2,3,4
 run scalability --out "$out" --uavs 20 --methods variant-a,hama,maddpg --seeds 0,1,2
 run scalability --out "$out" --uavs 20 --methods benchmarl-mappo,benchmarl-masac,benchmarl-ippo --seeds 0,1,2
 run scalability --out "$out-absolute" --uavs 20 --methods ehcama --seeds 0,1,2 --set relative_positions=false
+run scalability --out "$out-sac-wall" --uavs 20 --methods sac --seeds 0,1,2 --set episodes=12800 --set eval_every=640 --set checkpoint_every=3200
 run scalability --out "$out" --uavs 20 --methods ehcama,dhcama,variant-a,hama,maddpg --seeds 3,4
 run ablation --out "$out"
 run scalability --out "$out" --uavs 20
