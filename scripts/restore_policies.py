@@ -11,8 +11,8 @@ from the config, are then the same), e.g.::
 then run this script. For each trial of ``SCRATCH/trials`` whose counterpart in ``OUT/trials``
 lacks ``policy.pt``, the two are compared, wall times aside: the training run of ``spec.json``
 (method, N, seed, config), ``run/eval.csv`` and ``run/metrics.csv`` (the per-episode log of
-losses and metrics), every ``evals/n*.json`` that both have and the rows and curve of
-``result.json``. Only a copy identical in all of them gives
+losses and metrics) and every ``evals/n*.json`` that both have (``result.json``'s rows and
+curve are made from these). Only a copy identical in all of them gives
 its ``policy.pt`` (written atomically, under the trial's lock); a copy that differs is named
 with the first difference and nothing is written. Training is deterministic on one CPU thread
 (README, Reliability), so a retrain on a machine of the same kind reproduces a trial to the last
@@ -25,7 +25,6 @@ trial should then be retrained in place instead (delete its directory).
 from __future__ import annotations
 
 import argparse
-import csv
 import json
 import sys
 from pathlib import Path
@@ -35,6 +34,7 @@ from ehcama.agent import POLICY_FILE
 from ehcama.experiments.trial import read_result, trial_lock
 from ehcama.io import atomic_write_bytes
 from ehcama.locks import DirectoryInUse
+from ehcama.plots import read_csv
 
 
 def without_walls(obj: Any) -> Any:
@@ -44,11 +44,6 @@ def without_walls(obj: Any) -> Any:
     if isinstance(obj, list):
         return [without_walls(v) for v in obj]
     return obj
-
-
-def _csv_rows(path: Path) -> list[dict[str, str]]:
-    with open(path, newline="") as handle:
-        return [without_walls(row) for row in csv.DictReader(handle)]
 
 
 def first_difference(copy: Path, trial: Path) -> str | None:
@@ -63,7 +58,7 @@ def first_difference(copy: Path, trial: Path) -> str | None:
     for name in ("run/eval.csv", "run/metrics.csv"):
         if not (copy / name).is_file() or not (trial / name).is_file():
             return f"{name} (missing)"
-        a, b = _csv_rows(copy / name), _csv_rows(trial / name)
+        a, b = (without_walls(read_csv(d / name)) for d in (copy, trial))
         if len(a) != len(b):
             return f"{name} ({len(a)} rows against {len(b)})"
         for row, (x, y) in enumerate(zip(a, b, strict=True), start=1):
@@ -73,15 +68,6 @@ def first_difference(copy: Path, trial: Path) -> str | None:
         other = copy / "evals" / path.name
         if other.is_file() and without_walls(json.loads(other.read_text())) != without_walls(json.loads(path.read_text())):
             return f"evals/{path.name}"
-    ours, theirs = read_result(copy), read_result(trial)
-    if ours is None or theirs is None:
-        return "result.json (missing)"
-    by_n = {row["eval_uavs"]: row for row in without_walls(ours["rows"])}
-    for row in without_walls(theirs["rows"]):
-        if row["eval_uavs"] in by_n and by_n[row["eval_uavs"]] != row:
-            return f"result.json (the row at N = {row['eval_uavs']})"
-    if without_walls(ours.get("curve", [])) != without_walls(theirs.get("curve", [])):
-        return "result.json (curve)"
     return None
 
 
