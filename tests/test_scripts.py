@@ -84,3 +84,39 @@ def test_restore_policies_takes_the_policy_of_a_retrained_copy_only_when_it_is_t
     assert _restore(str(tmp_path / "scratch"), str(tmp_path / "out")).stdout == ""
     proc = _restore(str(tmp_path / "nowhere"), str(tmp_path / "out"))
     assert proc.returncode == 1 and proc.stderr.strip().endswith("has no trials/ directory (give an experiment's --out)")
+
+
+@pytest.mark.skipif(shutil.which("git") is None or shutil.which("flock") is None, reason="needs git and flock(1)")
+def test_commit_trials_commits_finished_trials_and_leaves_held_and_running_ones(tmp_path):
+    from ehcama.locks import DirectoryLock
+
+    repo = tmp_path / "repo"
+    (repo / "scripts").mkdir(parents=True)
+    shutil.copy(ROOT / "scripts" / "commit_trials.sh", repo / "scripts")
+    for args in (["init", "-q"], ["config", "user.email", "t@example.org"], ["config", "user.name", "t"]):
+        subprocess.run(["git", *args], cwd=repo, check=True, timeout=60)
+    trials = repo / "docs" / "results" / "x" / "trials"
+    free = _trial(trials / "a-n20-s0", "a", 0, [0.1], [1.0])
+    busy = _trial(trials / "b-n20-s0", "b", 0, [0.2], [2.0])
+    (trials / "c-n20-s0" / "run").mkdir(parents=True)  # still training: no result.json yet
+    (trials / "c-n20-s0" / "run" / "metrics.csv").write_text("episode\n1\n")
+    (trials.parent / "scalability.md").write_text("table\n")
+
+    def commit() -> set[str]:
+        done = subprocess.run(["bash", str(repo / "scripts" / "commit_trials.sh"), str(trials.parent)],
+                              cwd=repo, capture_output=True, text=True, timeout=120)  # fmt: skip
+        assert done.returncode == 0, done.stderr
+        listed = subprocess.run(["git", "ls-files"], cwd=repo, capture_output=True, text=True, check=True, timeout=60)
+        return set(listed.stdout.split())
+
+    prefix = "docs/results/x/"
+    with DirectoryLock(busy, "trial directory").acquire():  # being evaluated at more N by another process
+        files = commit()
+    assert prefix + "trials/a-n20-s0/result.json" in files and prefix + "scalability.md" in files
+    assert not any(f.startswith((prefix + "trials/b-n20-s0/", prefix + "trials/c-n20-s0/")) for f in files)
+    (free / "result.json").write_text((free / "result.json").read_text())  # unchanged: nothing to commit
+    files = commit()  # the lock is free now: its trial lands, the running one still does not
+    assert prefix + "trials/b-n20-s0/result.json" in files
+    assert not any(f.startswith(prefix + "trials/c-n20-s0/") for f in files)
+    log = subprocess.run(["git", "log", "--format=%s"], cwd=repo, capture_output=True, text=True, check=True, timeout=60)
+    assert log.stdout.split("\n")[:2] == ["x grid: finished trials b-n20-s0", "x grid: finished trials a-n20-s0"]
