@@ -284,6 +284,12 @@ class Trainer:
     def checkpoint_path(self) -> Path:
         return self.run_dir / "checkpoints" / "last.pt"
 
+    def _in_run(self, path: Path) -> str:
+        """``path`` as train.log names it: relative to the run directory, which holds the log, so
+        that a log committed with a run's small files never names the machine's directories
+        (a trial under Ray gets an absolute run directory)."""
+        return f"{path.relative_to(self.run_dir).as_posix()} (in the run directory)"
+
     def state_dict(self) -> dict[str, Any]:
         """Everything needed to continue the run exactly (on the CPU, bit for bit)."""
         return {
@@ -438,7 +444,7 @@ class Trainer:
         if resumed:
             self.load_state_dict(load_checkpoint(self.checkpoint_path, map_location=self.device))
             self._truncate_logs()
-            log.info("resumed %s at %d episodes from %s", cfg.method, self.episodes, self.checkpoint_path)
+            log.info("resumed %s at %d episodes from %s", cfg.method, self.episodes, self._in_run(self.checkpoint_path))
         else:
             for name in ("metrics.csv", "eval.csv"):  # a resume before the first checkpoint starts over
                 (self.run_dir / name).unlink(missing_ok=True)
@@ -477,7 +483,7 @@ class Trainer:
             writer.flush()
             writer.close()
             if not (self.run_dir / "eval.json").exists() and self.episodes < cfg.episodes:
-                log.info("stopped at %d episodes; the last checkpoint is %s", self.episodes, self.checkpoint_path)
+                log.info("stopped at %d episodes; the last checkpoint is %s", self.episodes, self._in_run(self.checkpoint_path))
         wall = self._wall()
         log.info("trained %d episodes, %d timeslots, %d updates in %.1f s", self.episodes, self.timeslots, self.updates, wall)
         result = self.finish(eval_csv, wall)
@@ -526,7 +532,7 @@ class Trainer:
             frames, _ = record_episode(env, controller, seed=seed)
             save_gif(frames, self.run_dir / "swarm.gif")
             save_png(frames[-1], self.run_dir / "swarm.png")
-        log.info("final evaluation written to %s", self.run_dir / "eval.md")
+        log.info("final evaluation written to %s", self._in_run(self.run_dir / "eval.md"))
         return result
 
 
