@@ -92,7 +92,10 @@ def test_a_trial_interrupted_after_a_checkpoint_resumes_to_the_same_result(tmp_p
     assert not is_finished(spec, tmp_path / "part")
     assert (tmp_path / "part" / "run" / "checkpoints" / "last.pt").is_file()
     part = execute_trial(spec, tmp_path / "part")
-    assert "resumed ehcama at 8 episodes" in (tmp_path / "part" / "run" / "train.log").read_text()
+    log = (tmp_path / "part" / "run" / "train.log").read_text()
+    assert "resumed ehcama at 8 episodes from checkpoints/last.pt (in the run directory)" in log
+    # the log travels with a trial's committed small files: it names no directory of this machine
+    assert "final evaluation written to eval.md (in the run directory)" in log and str(tmp_path) not in log
     assert part["rows"] == [{**r, "train_wall_s": p["train_wall_s"], "eval_wall_s": p["eval_wall_s"]}
                             for r, p in zip(full["rows"], part["rows"], strict=True)]  # fmt: skip
     assert part["curve"] == full["curve"]
