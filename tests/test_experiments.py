@@ -172,6 +172,30 @@ def test_result_files_hold_the_few_seed_statistics_of_every_episode(tmp_path):
     assert "reference" not in (tmp_path / "scalability.csv").read_text()  # the CSV holds trained methods only
 
 
+def test_transfer_puts_the_reference_policies_beside_the_transferred_policy_at_every_n(tmp_path):
+    from ehcama.envs.policies import make_policy
+    from ehcama.evaluation import run_episodes
+    from ehcama.train import EVAL_SEED_OFFSET
+
+    plan = make_plan("transfer", "smoke", methods=("ehcama",), uavs=(4,), large=(6,), seeds=(0,))
+    run_experiment(plan, tmp_path, backend="local", echo=lambda *_: None)
+    md = (tmp_path / "transfer.md").read_text()
+    # at the trained N as before, and at N = 6 with the transferred policy's trained N and episodes
+    for policy in ("random", "heuristic"):
+        assert f"| {policy} (reference) | 4 | 4 | 1 |" in md and f"| {policy} (reference) | 4 | 6 | 1 |" in md
+    heuristic = next(line for line in md.splitlines() if line.startswith("| heuristic (reference) | 4 | 6 | 1 x 2 |"))
+    assert 0.0 <= float(heuristic.strip("|").split("|")[6].split()[0]) <= 1.0  # P(EHCAMA from 4 > heuristic) at 6
+    transferred = md.split("CFE of the policies trained at N = 4, evaluated at N")[1].split("CFE of the policies trained and")[0]
+    assert "| heuristic (reference) |" in transferred
+    spec = plan.trials[0]
+    scenario = spec.train_config().env
+    direct = run_episodes(make_policy("heuristic", seed=0), type(scenario).from_dict({**scenario.to_dict(), "num_uavs": 6}),
+                          2, seed=EVAL_SEED_OFFSET)  # fmt: skip
+    kept = json.loads(next(tmp_path.glob("references/heuristic-n6-s0-e2-*.json")).read_text())
+    assert kept["per_episode"]["cfe"] == pytest.approx(direct["cfe"].tolist())
+    assert "reference" not in (tmp_path / "transfer.csv").read_text()
+
+
 # ---------------------------------------------------------------- the real Ray path, the CLI and the figures
 @pytest.mark.slow
 @pytest.mark.xdist_group("ray")  # one Ray cluster at a time: see tests/test_faults.py

@@ -31,19 +31,24 @@ def reference_label(policy: str) -> str:
 
 
 def reference_rows(plan: ExperimentPlan, rows: list[dict[str, Any]], out: Path) -> list[dict[str, Any]]:
-    """Rows like a trial's (method ``"<policy> (reference)"``, trained N = evaluated N) of each
-    reference policy for every (evaluated N, seed, episodes) of the rows of policies evaluated
-    at the N they were trained at."""
+    """Rows like a trial's (method ``"<policy> (reference)"``) of each reference policy for every
+    (evaluated N, seed, episodes) of the rows of policies evaluated at the N they were trained at
+    (trained N = evaluated N), and in transfer also of the transferred policies' rows: a reference
+    policy needs no training, so there it stands beside them at every evaluated N, with their
+    trained N (the source), which pairs it with EHCAMA's transferred policy in the few-seed
+    statistics. (A transferred policy's only other yardstick is one trained at that N, which the
+    budget gives at few team sizes.)"""
     from ehcama.envs.config import ReconConfig
     from ehcama.envs.policies import make_policy
     from ehcama.experiments.trial import trial_episodes
     from ehcama.io import atomic_write_json
 
     scenarios = {(t.uavs, t.seed): t.config["env"] for t in plan.trials if "env" in t.config}
-    wanted = sorted({(int(r["eval_uavs"]), int(r["seed"]), int(r["eval_episodes"])) for r in rows
-                     if int(r["trained_uavs"]) == int(r["eval_uavs"])})  # fmt: skip
+    source = plan.transfer_from if plan.experiment == "transfer" else None
+    wanted = sorted({(int(r["trained_uavs"]), int(r["eval_uavs"]), int(r["seed"]), int(r["eval_episodes"])) for r in rows
+                     if int(r["trained_uavs"]) in (int(r["eval_uavs"]), source)})  # fmt: skip
     out_rows = []
-    for n, seed, episodes in wanted:
+    for trained, n, seed, episodes in wanted:
         env = scenarios.get((n, seed)) or next(iter(scenarios.values()), None)
         if env is None:
             continue
@@ -58,7 +63,7 @@ def reference_rows(plan: ExperimentPlan, rows: list[dict[str, Any]], out: Path) 
                         "per_episode": {m: [float(v) for v in per_episode[m]] for m in METRICS}}  # fmt: skip
                 path.parent.mkdir(parents=True, exist_ok=True)
                 atomic_write_json(path, data)
-            out_rows.append({"method": reference_label(policy), "trained_uavs": n, "eval_uavs": n, "seed": seed,
+            out_rows.append({"method": reference_label(policy), "trained_uavs": trained, "eval_uavs": n, "seed": seed,
                              "eval_episodes": episodes, **{m: float(np.mean(data["per_episode"][m])) for m in METRICS},
                              "per_episode": data["per_episode"]})  # fmt: skip
     return out_rows

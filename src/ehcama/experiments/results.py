@@ -29,7 +29,7 @@ import numpy as np
 from ehcama.evaluation import METRICS
 from ehcama.experiments.peers import is_peer
 from ehcama.experiments.plan import ExperimentPlan
-from ehcama.experiments.references import reference_rows
+from ehcama.experiments.references import REFERENCE_POLICIES, reference_label, reference_rows
 from ehcama.experiments.runner import trial_dir
 from ehcama.experiments.trial import CURVE_FIELDS, ROW_FIELDS, is_finished, read_result
 from ehcama.io import atomic_write_text
@@ -102,12 +102,13 @@ def _cell(stat: tuple[float, float, float]) -> str:
 
 
 def _cfe_by_n(rows: list[dict[str, Any]], plan: ExperimentPlan, title: str) -> str:
-    """One row per method, one column per evaluated N: CFE, mean over seeds [95% interval]."""
+    """One row per method (then the reference policies, where ``rows`` hold them), one column per
+    evaluated N: CFE, mean over seeds [95% interval]."""
     stats = {(g["method"], int(g["eval_uavs"])): g["cfe"] for g in group_stats(rows, ("method", "eval_uavs"), ("cfe",))}
     ns = sorted({n for _, n in stats})
     lines = [f"{title}:\n", "| method | " + " | ".join(f"N = {n}" for n in ns) + " |",
              "|---|" + "---:|" * len(ns)]  # fmt: skip
-    for method in plan.methods:
+    for method in (*plan.methods, *map(reference_label, REFERENCE_POLICIES)):
         if any(m == method for m, _ in stats):
             lines.append(f"| {label(method)} | " + " | ".join(_cell(stats[method, n]) if (method, n) in stats else "" for n in ns) + " |")
     return "\n".join(lines) + "\n"
