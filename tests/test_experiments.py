@@ -196,6 +196,24 @@ def test_transfer_puts_the_reference_policies_beside_the_transferred_policy_at_e
     assert "reference" not in (tmp_path / "transfer.csv").read_text()
 
 
+def test_trained_only_evaluates_the_trained_trials_at_new_n_and_trains_nothing(tmp_path, capsys):
+    common = ["--preset", "smoke", "--out", str(tmp_path), "--seeds", "0", "--methods", "ehcama", "--backend", "local"]
+    assert main(["experiment", "scalability", "--uavs", "4", *common]) == 0
+    capsys.readouterr()
+    transfer = ["experiment", "transfer", "--uavs", "4,6", "--large", "12", *common]
+    assert main([*transfer, "--trained-only"]) == 0
+    out = capsys.readouterr().out
+    assert "2 trials, 0 already finished, 1 to run, 1 not trained yet and left untrained (--trained-only)" in out
+    assert "--trained-only: 1 trials not trained yet" in out
+    rows = read(tmp_path / "transfer.csv")
+    assert {(r["trained_uavs"], r["eval_uavs"]) for r in rows} == {("4", "4"), ("4", "6"), ("4", "12")}
+    assert sorted(p.name for p in tmp_path.glob("trials/*")) == [next(tmp_path.glob("trials/*")).name]  # N = 6 never started
+    record = json.loads((tmp_path / "transfer.json").read_text())
+    assert record["runs"][-1]["ran"] == 1 and record["runs"][-1]["untrained_left"] == 1
+    assert main([*transfer, "--trained-only", "--no-train"]) == 2
+    assert "give one of them" in capsys.readouterr().err
+
+
 # ---------------------------------------------------------------- the real Ray path, the CLI and the figures
 @pytest.mark.slow
 @pytest.mark.xdist_group("ray")  # one Ray cluster at a time: see tests/test_faults.py

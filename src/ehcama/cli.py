@@ -322,9 +322,13 @@ def _int_list(option: str, text: str | None) -> tuple[int, ...] | None:
 @click.option("--max-concurrent", default=0, show_default=True, help="Trials at once (0: as many as the resources allow).")
 @click.option("--backend", default="ray", show_default=True, help="ray (Ray Tune) or local (this process, one trial at a time).")
 @click.option("--no-train", is_flag=True, help="Train nothing: write the result files and figure from the trials already finished in --out.")
+@click.option("--trained-only", is_flag=True,
+              help="Train nothing new: evaluate the trials whose training has finished in --out at every team size asked for "
+                   "(transfer's N = 20 policies without its runs at the other N), and write the result files.")
 def experiment(experiment: str, preset_name: str, out: Path | None, methods: str | None, uavs: str | None, large: str | None,
                transfer_from: int | None, seeds: str | None, overrides: tuple[str, ...], cpus_per_trial: float,
-               gpus_per_trial: float, address: str | None, max_concurrent: int, backend: str, no_train: bool) -> None:  # fmt: skip
+               gpus_per_trial: float, address: str | None, max_concurrent: int, backend: str, no_train: bool,
+               trained_only: bool) -> None:  # fmt: skip
     """Run one of the paper's experiments and write its results CSV, Markdown table and figure."""
     from ehcama.experiments import make_plan, run_experiment
     from ehcama.train import use_threads
@@ -339,9 +343,11 @@ def experiment(experiment: str, preset_name: str, out: Path | None, methods: str
         transfer_from=transfer_from, overrides=_parse_overrides(overrides) or None,
     )  # fmt: skip
     out = out if out is not None else Path("results") / preset_name
+    if no_train and trained_only:
+        _fail("--no-train evaluates nothing and --trained-only evaluates the trained trials: give one of them")
     if no_train and not (out / "trials").is_dir():
         _fail(f"--no-train writes the results of the trials in --out, and {out} holds none")
-    summary = run_experiment(plan, out, train=not no_train, backend=backend, cpus_per_trial=cpus_per_trial,
+    summary = run_experiment(plan, out, train=not no_train, trained_only=trained_only, backend=backend, cpus_per_trial=cpus_per_trial,
                              gpus_per_trial=gpus_per_trial, address=address, max_concurrent=max_concurrent, echo=click.echo)  # fmt: skip
     results = summary["results"]
     click.echo((out / f"{plan.experiment}.md").read_text())
@@ -359,8 +365,12 @@ def experiment(experiment: str, preset_name: str, out: Path | None, methods: str
         click.echo(f"ehcama: trial failed: {line}", err=True)
     if summary["figure_error"]:
         click.echo(f"ehcama: no figure: {summary['figure_error']}", err=True)
-    if summary["errors"] or results["missing"]:
-        _fail(f"{len(results['missing'])} of {summary['trials']} trials are incomplete "
+    untrained = set(summary["untrained"])
+    if untrained:
+        click.echo(f"--trained-only: {len(untrained)} trials not trained yet, left for a run without --trained-only")
+    incomplete = [key for key in results["missing"] if key not in untrained]
+    if summary["errors"] or incomplete:
+        _fail(f"{len(incomplete)} of {summary['trials']} trials are incomplete "
               f"({len(summary['errors'])} failed this time); run the same command again to retry them")
 
 

@@ -32,14 +32,19 @@ from ehcama.experiments.runner import (
 from ehcama.experiments.trial import backfill_policies, execute_trial, read_result
 
 
-def run_experiment(plan: ExperimentPlan, out: Path, train: bool = True, **options: Any) -> dict[str, Any]:
+def run_experiment(plan: ExperimentPlan, out: Path, train: bool = True, trained_only: bool = False, **options: Any) -> dict[str, Any]:
     """Run ``plan`` into ``out`` (see :func:`run_plan` for the options), then write its result
     files and figure from the trial directories; returns the run summary with ``results``.
 
     ``train=False`` trains nothing: the result files and figure are written from the trials
     already finished in ``out`` (a grid still running elsewhere, or stopped half-way), and the
-    others are in ``results["missing"]``.
+    others are in ``results["missing"]``. ``trained_only=True`` trains nothing new either, but
+    evaluates the trials whose training has finished at the team sizes the plan asks for (e.g.
+    transfer's evaluations of the N = 20 policies, without its runs at the other N); the trials
+    left untrained are in ``summary["untrained"]`` (and in ``results["missing"]``).
     """
+    if trained_only and not train:
+        raise ValueError("--trained-only evaluates trained trials and --no-train evaluates nothing: give one of them")
     opts = {"backend": "ray", "cpus_per_trial": 1.0, "gpus_per_trial": 0.0, "address": None, "max_concurrent": 0,
             "verbose": 1, "echo": print, **options}  # fmt: skip
     check_options(**opts, import_ray=train)  # --no-train: still one line for a bad option
@@ -47,9 +52,9 @@ def run_experiment(plan: ExperimentPlan, out: Path, train: bool = True, **option
         raise ValueError(f"--no-train: none of the {len(plan.trials)} trials of this {plan.experiment} has a result in {out}")
     with experiment_lock(Path(out)):  # the grid and the result files, by one driver
         if train:
-            summary = run_locked(plan, Path(out), **opts)
+            summary = run_locked(plan, Path(out), **opts, trained_only=trained_only)
         else:
-            summary = {"trials": len(plan.trials), "skipped": 0, "ran": 0, "errors": [], "wall_s": 0.0}
+            summary = {"trials": len(plan.trials), "skipped": 0, "ran": 0, "errors": [], "wall_s": 0.0, "untrained": []}
         summary["policies"] = backfill_policies(plan, Path(out))
         summary["results"] = write_results(plan, Path(out))
         if not train:

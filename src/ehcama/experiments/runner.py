@@ -195,12 +195,24 @@ def run_plan(
         return run_locked(plan, Path(out), backend, cpus_per_trial, gpus_per_trial, address, max_concurrent, verbose, echo)
 
 
+def is_trained(out: Path, spec: TrialSpec) -> bool:
+    """True when the trial's training run has finished (its final evaluation is written): the
+    trial then only needs evaluations at team sizes it has not been evaluated at."""
+    return (trial_dir(out, spec) / "run" / "eval.json").is_file()
+
+
 def run_locked(plan: ExperimentPlan, out: Path, backend: str, cpus_per_trial: float, gpus_per_trial: float,
-               address: str | None, max_concurrent: int, verbose: int, echo: Any) -> dict[str, Any]:  # fmt: skip
-    """:func:`run_plan` for a caller that holds ``out``'s lock."""
+               address: str | None, max_concurrent: int, verbose: int, echo: Any,
+               trained_only: bool = False) -> dict[str, Any]:  # fmt: skip
+    """:func:`run_plan` for a caller that holds ``out``'s lock. ``trained_only``: run only the
+    trials whose training has finished (evaluations at new team sizes), and leave the others,
+    counted in ``untrained``."""
     pending = [s for s in plan.trials if not is_finished(s, trial_dir(out, s))]
     skipped = len(plan.trials) - len(pending)
-    echo(f"{plan.experiment} ({plan.preset}): {len(plan.trials)} trials, {skipped} already finished, {len(pending)} to run")
+    untrained = [s for s in pending if not is_trained(out, s)] if trained_only else []
+    pending = [s for s in pending if s not in untrained]
+    left = f", {len(untrained)} not trained yet and left untrained (--trained-only)" if trained_only else ""
+    echo(f"{plan.experiment} ({plan.preset}): {len(plan.trials)} trials, {skipped} already finished, {len(pending)} to run{left}")
     start = time.perf_counter()
     errors: list[str] = []
     if pending:
@@ -213,11 +225,13 @@ def run_locked(plan: ExperimentPlan, out: Path, backend: str, cpus_per_trial: fl
     record = _record(out, plan)
     record["runs"].append({"finished": time.strftime("%Y-%m-%dT%H:%M:%S"), "backend": backend, "ran": len(pending),
                            "skipped": skipped, "errors": errors, "wall_s": round(wall, 1),
-                           "cpus_per_trial": cpus_per_trial, "gpus_per_trial": gpus_per_trial})  # fmt: skip
+                           "cpus_per_trial": cpus_per_trial, "gpus_per_trial": gpus_per_trial,
+                           **({"untrained_left": len(untrained)} if trained_only else {})})  # fmt: skip
     from ehcama.experiments.results import write_result_file
 
     write_result_file(out / f"{plan.experiment}.json", json.dumps(record, indent=2, sort_keys=True) + "\n")
-    return {"trials": len(plan.trials), "skipped": skipped, "ran": len(pending), "errors": errors, "wall_s": wall}
+    return {"trials": len(plan.trials), "skipped": skipped, "ran": len(pending), "errors": errors, "wall_s": wall,
+            "untrained": [s.key for s in untrained]}  # fmt: skip
 
 
 def _record(out: Path, plan: ExperimentPlan) -> dict[str, Any]:
