@@ -73,6 +73,27 @@ def smoke_spec(method="ehcama", experiment="transfer", **kw):
     return plan.trials[0]
 
 
+def test_spec_json_says_what_a_trial_last_finished_also_after_a_failed_later_run(tmp_path, monkeypatch):
+    import ehcama.experiments.trial as trial
+
+    first, wider = smoke_spec(experiment="scalability", uavs=(4,)), smoke_spec(uavs=(4,), large=(6,))
+    assert first.key == wider.key and first.evals == (4,) and wider.evals == (4, 6)
+    execute_trial(first, tmp_path / "t")
+    finished = (tmp_path / "t" / "spec.json").read_text()
+    assert json.loads(finished)["evals"] == [4]
+
+    def fail(*args, **kwargs):
+        raise ValueError("no policy")
+
+    monkeypatch.setattr(trial, "_evaluate", fail)
+    with pytest.raises(ValueError, match="no policy"):
+        execute_trial(wider, tmp_path / "t")
+    assert (tmp_path / "t" / "spec.json").read_text() == finished  # not the spec that failed
+    monkeypatch.undo()
+    execute_trial(wider, tmp_path / "t")
+    assert json.loads((tmp_path / "t" / "spec.json").read_text())["evals"] == [4, 6]
+
+
 def test_a_trial_interrupted_after_a_checkpoint_resumes_to_the_same_result(tmp_path, monkeypatch):
     spec = smoke_spec(uavs=(4,), large=(6,))
     full = execute_trial(spec, tmp_path / "full")

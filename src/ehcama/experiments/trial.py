@@ -2,7 +2,8 @@
 
 A trial directory holds::
 
-    spec.json          the TrialSpec it was last run for
+    spec.json          the TrialSpec it last finished (before it first finishes: the one it is
+                       being trained for; a later run that fails leaves it as it was)
     run/               an ordinary run directory (``ehcama train``'s layout: config, logs,
                        metrics, checkpoints, eval.json, policy.pt: the trained actor, which
                        evaluates the trial at any N once its checkpoints are gone)
@@ -170,7 +171,8 @@ def trial_lock(trial_dir: Path, wait: float = TRIAL_LOCK_WAIT_S) -> DirectoryLoc
 
 def _execute(spec: TrialSpec, trial_dir: Path) -> dict[str, Any]:
     (trial_dir / "evals").mkdir(parents=True, exist_ok=True)
-    atomic_write_json(trial_dir / "spec.json", spec.to_dict())
+    if not (trial_dir / "spec.json").is_file():  # a new trial says what it is being trained for
+        atomic_write_json(trial_dir / "spec.json", spec.to_dict())
     run_dir = trial_dir / "run"
     trained = _train(spec, run_dir)
     from ehcama.envs import resolve_device
@@ -194,6 +196,7 @@ def _execute(spec: TrialSpec, trial_dir: Path) -> dict[str, Any]:
         rows = merge_rows(previous["rows"], rows)
     result = {"key": spec.key, "rows": rows, "curve": _curve(spec, run_dir)}
     atomic_write_json(result_path(trial_dir), result)
+    atomic_write_json(trial_dir / "spec.json", spec.to_dict())  # what it has now finished
     return result
 
 
