@@ -4,8 +4,9 @@
 # logs and Ray's files are ignored by .gitignore), with the experiment's result files and the
 # reference policies' evaluations, so that a grid that runs for hours loses at most its trials
 # in flight. A trial whose lock is held (being trained, or evaluated at more team sizes by a
-# later experiment: its result.json is then from before) is left for a later pass, so that a
-# commit never holds half of its files. Usage: scripts/commit_trials.sh DIR [--loop SECONDS]
+# later experiment: its result.json is then from before) is left for a later pass, and the
+# others' locks are held until they are committed, so that a commit never holds half of a
+# trial's files. Usage: scripts/commit_trials.sh DIR [--loop SECONDS]
 set -uo pipefail  # no -e: one failed git call (a busy index) must not end the loop
 usage="usage: scripts/commit_trials.sh DIR [--loop SECONDS]"
 [[ $# -eq 1 || ($# -eq 3 && $2 == --loop) ]] || { echo "$usage" >&2; exit 2; }
@@ -15,18 +16,30 @@ every=${3:-0}
 dir=$(realpath "$1")
 cd "$(git -C "$(dirname "$0")" rev-parse --show-toplevel)" || exit 2
 shopt -s nullglob
-# held: the trial's flock(2) lock (ehcama.locks) is taken by another process right now. flock(1)
-# takes it for an instant with -n, so it never waits for (or delays) the owner beyond that
-# instant; without flock(1) (not Linux) every trial counts as free, as before.
-held() { [[ -e $1/.lock ]] && command -v flock >/dev/null && ! flock -n "$1/.lock" true; }
+# take: hold the trial's flock(2) lock (ehcama.locks) until this pass has committed, so that no
+# experiment writes the trial between the check and the commit (an owner waits up to 120 s for
+# the lock; a pass takes seconds). Fails when another process holds it now: the trial waits for a
+# later pass. Without flock(1) (not Linux) every trial counts as free, unlocked, as before.
+locks=()
+take() {
+  [[ -e $1/.lock ]] && command -v flock >/dev/null || return 0
+  local fd rc
+  exec {fd}<"$1/.lock" || return 1
+  flock -n -E 75 "$fd"
+  rc=$?
+  if ((rc == 0)); then locks+=("$fd"); return 0; fi
+  exec {fd}<&-
+  ((rc == 75)) || echo "cannot lock $1/.lock (flock exit $rc): left for a later pass" >&2
+  return 1
+}
+release() { local fd; for fd in "${locks[@]}"; do exec {fd}<&-; done; locks=(); }
 while true; do
   added=() paths=()
   for result in "$dir"/trials/*/result.json; do
     trial=$(dirname "$result")
-    held "$trial" && continue
-    if [[ -n $(git status --porcelain -- "$trial") ]]; then
-      added+=("$(basename "$trial")") paths+=("$trial")
-    fi
+    [[ -n $(git status --porcelain -- "$trial") ]] || continue
+    take "$trial" || continue  # being written (trained, or evaluated at more N): a later pass
+    added+=("$(basename "$trial")") paths+=("$trial")
   done
   if ((${#added[@]})); then
     paths+=("$dir"/*.csv "$dir"/*.md "$dir"/*.json "$dir"/*.png "$dir"/reference[s])  # a glob: absent, it expands to nothing
@@ -34,6 +47,7 @@ while true; do
     git add -- "${paths[@]}" && git commit -q -m "$(basename "$dir") grid: finished trials ${added[*]}" -- "${paths[@]}" \
       && echo "committed ${added[*]}"
   fi
+  release
   ((every > 0)) || break
   sleep "$every"
 done

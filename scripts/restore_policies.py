@@ -87,7 +87,7 @@ def main() -> None:
         if read_result(copy) is None or read_result(trial) is None:
             continue  # either is still unfinished
         try:
-            with trial_lock(trial, wait=0):
+            with trial_lock(trial, wait=10):  # a few seconds: scripts/commit_trials.sh holds it while it commits
                 difference = first_difference(copy, trial)
                 if difference is None:
                     atomic_write_bytes(trial / "run" / POLICY_FILE, (copy / "run" / POLICY_FILE).read_bytes())

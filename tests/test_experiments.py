@@ -224,8 +224,8 @@ def test_trained_only_evaluates_the_trained_trials_at_new_n_and_trains_nothing(t
     transfer = ["experiment", "transfer", "--uavs", "4,6", "--large", "12", *common]
     assert main([*transfer, "--trained-only"]) == 0
     out = capsys.readouterr().out
-    assert "2 trials, 0 already finished, 1 to run, 1 not trained yet and left untrained (--trained-only)" in out
-    assert "--trained-only: 1 trials not trained yet" in out
+    assert "2 trials, 0 already finished, 1 to run, 1 not trained yet and 0 finished without a policy to evaluate" in out
+    assert "--trained-only: left as they are: 1 not trained yet" in out
     rows = read(tmp_path / "transfer.csv")
     assert {(r["trained_uavs"], r["eval_uavs"]) for r in rows} == {("4", "4"), ("4", "6"), ("4", "12")}
     assert sorted(p.name for p in tmp_path.glob("trials/*")) == [next(tmp_path.glob("trials/*")).name]  # N = 6 never started
@@ -233,6 +233,16 @@ def test_trained_only_evaluates_the_trained_trials_at_new_n_and_trains_nothing(t
     assert record["runs"][-1]["ran"] == 1 and record["runs"][-1]["untrained_left"] == 1
     assert main([*transfer, "--trained-only", "--no-train"]) == 2
     assert "give one of them" in capsys.readouterr().err
+    # a trial that finished without its policy (checkpoints gone) is named and left, not retried
+    trial = next(tmp_path.glob("trials/*"))
+    (trial / "run" / "policy.pt").unlink()
+    shutil.rmtree(trial / "run" / "checkpoints")
+    assert main([*transfer, "--trained-only", "--large", "20"]) == 0
+    out = capsys.readouterr().out
+    assert "0 to run, 1 not trained yet and 1 finished without a policy to evaluate" in out
+    assert f"{trial.name}: finished, but its policy.pt is gone" in out
+    assert main(["experiment", "transfer", *common[:2], "--out", str(tmp_path / "typo"), *common[4:], "--trained-only"]) == 2
+    assert "--trained-only works on the trials in --out" in capsys.readouterr().err and not (tmp_path / "typo").exists()
 
 
 # ---------------------------------------------------------------- the real Ray path, the CLI and the figures

@@ -109,9 +109,15 @@ def test_commit_trials_commits_finished_trials_and_leaves_held_and_running_ones(
         listed = subprocess.run(["git", "ls-files"], cwd=repo, capture_output=True, text=True, check=True, timeout=60)
         return set(listed.stdout.split())
 
+    # a pre-commit hook sees whether the trial being committed is still locked against writers
+    hook = repo / ".git" / "hooks" / "pre-commit"
+    hook.write_text(f"#!/bin/sh\nflock -n '{free}/.lock' true && echo free >> '{tmp_path}/hook' || echo held >> '{tmp_path}/hook'\n")
+    hook.chmod(0o755)
+    (free / ".lock").touch()
     prefix = "docs/results/x/"
     with DirectoryLock(busy, "trial directory").acquire():  # being evaluated at more N by another process
         files = commit()
+    assert (tmp_path / "hook").read_text() == "held\n"  # no experiment could write it during the commit
     assert prefix + "trials/a-n20-s0/result.json" in files and prefix + "scalability.md" in files
     assert not any(f.startswith((prefix + "trials/b-n20-s0/", prefix + "trials/c-n20-s0/")) for f in files)
     (free / "result.json").write_text((free / "result.json").read_text())  # unchanged: nothing to commit

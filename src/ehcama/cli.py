@@ -345,8 +345,9 @@ def experiment(experiment: str, preset_name: str, out: Path | None, methods: str
     out = out if out is not None else Path("results") / preset_name
     if no_train and trained_only:
         _fail("--no-train evaluates nothing and --trained-only evaluates the trained trials: give one of them")
-    if no_train and not (out / "trials").is_dir():
-        _fail(f"--no-train writes the results of the trials in --out, and {out} holds none")
+    for flag, given in (("--no-train", no_train), ("--trained-only", trained_only)):
+        if given and not (out / "trials").is_dir():
+            _fail(f"{flag} works on the trials in --out, and {out} holds none")
     summary = run_experiment(plan, out, train=not no_train, trained_only=trained_only, backend=backend, cpus_per_trial=cpus_per_trial,
                              gpus_per_trial=gpus_per_trial, address=address, max_concurrent=max_concurrent, echo=click.echo)  # fmt: skip
     results = summary["results"]
@@ -367,7 +368,9 @@ def experiment(experiment: str, preset_name: str, out: Path | None, methods: str
         click.echo(f"ehcama: no figure: {summary['figure_error']}", err=True)
     untrained = set(summary["untrained"])
     if untrained:
-        click.echo(f"--trained-only: {len(untrained)} trials not trained yet, left for a run without --trained-only")
+        waiting = len(untrained) - len(summary["no_policy"])
+        click.echo(f"--trained-only: left as they are: {waiting} not trained yet (a run without --trained-only trains "
+                   f"them), {len(summary['no_policy'])} finished without a policy (named above)")  # fmt: skip
     incomplete = [key for key in results["missing"] if key not in untrained]
     if summary["errors"] or incomplete:
         _fail(f"{len(incomplete)} of {summary['trials']} trials are incomplete "

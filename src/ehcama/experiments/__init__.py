@@ -27,6 +27,7 @@ from ehcama.experiments.runner import (
     experiment_lock,
     run_locked,
     run_plan,
+    training_state,
     trial_dir,
 )
 from ehcama.experiments.trial import backfill_policies, execute_trial, read_result
@@ -50,11 +51,15 @@ def run_experiment(plan: ExperimentPlan, out: Path, train: bool = True, trained_
     check_options(**opts, import_ray=train)  # --no-train: still one line for a bad option
     if not train and not any(read_result(trial_dir(Path(out), spec)) for spec in plan.trials):
         raise ValueError(f"--no-train: none of the {len(plan.trials)} trials of this {plan.experiment} has a result in {out}")
+    if trained_only and not any(training_state(Path(out), spec) == "trained" or read_result(trial_dir(Path(out), spec))
+                                for spec in plan.trials):  # fmt: skip
+        raise ValueError(f"--trained-only: none of the {len(plan.trials)} trials of this {plan.experiment} is trained in {out}")
     with experiment_lock(Path(out)):  # the grid and the result files, by one driver
         if train:
             summary = run_locked(plan, Path(out), **opts, trained_only=trained_only)
         else:
-            summary = {"trials": len(plan.trials), "skipped": 0, "ran": 0, "errors": [], "wall_s": 0.0, "untrained": []}
+            summary = {"trials": len(plan.trials), "skipped": 0, "ran": 0, "errors": [], "wall_s": 0.0, "untrained": [],
+                       "no_policy": []}  # fmt: skip
         summary["policies"] = backfill_policies(plan, Path(out))
         summary["results"] = write_results(plan, Path(out))
         if not train:

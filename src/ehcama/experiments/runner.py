@@ -195,10 +195,19 @@ def run_plan(
         return run_locked(plan, Path(out), backend, cpus_per_trial, gpus_per_trial, address, max_concurrent, verbose, echo)
 
 
-def is_trained(out: Path, spec: TrialSpec) -> bool:
-    """True when the trial's training run has finished (its final evaluation is written): the
-    trial then only needs evaluations at team sizes it has not been evaluated at."""
-    return (trial_dir(out, spec) / "run" / "eval.json").is_file()
+def training_state(out: Path, spec: TrialSpec) -> str:
+    """``"trained"``: the trial's training run has finished and its policy is there to evaluate
+    it at more team sizes (``policy.pt``, or the final checkpoint it is written from); ``"no
+    policy"``: it finished, but its policy is gone (a trial that predates ``policy.pt`` whose
+    checkpoints stayed on another machine); ``"untrained"``: it has not finished training."""
+    from ehcama.experiments.peers import PEER_FILE, POLICY_FILE, is_peer
+
+    run = trial_dir(out, spec) / "run"
+    if is_peer(spec.method):  # a peer writes its policy, then peer.json, when its training ends
+        return "trained" if (run / PEER_FILE).is_file() and (run / POLICY_FILE).is_file() else "untrained"
+    if not (run / "eval.json").is_file():
+        return "untrained"
+    return "trained" if (run / POLICY_FILE).is_file() or (run / "checkpoints" / "last.pt").is_file() else "no policy"
 
 
 def run_locked(plan: ExperimentPlan, out: Path, backend: str, cpus_per_trial: float, gpus_per_trial: float,
@@ -206,13 +215,19 @@ def run_locked(plan: ExperimentPlan, out: Path, backend: str, cpus_per_trial: fl
                trained_only: bool = False) -> dict[str, Any]:  # fmt: skip
     """:func:`run_plan` for a caller that holds ``out``'s lock. ``trained_only``: run only the
     trials whose training has finished (evaluations at new team sizes), and leave the others,
-    counted in ``untrained``."""
+    counted in ``untrained`` (with those that finished without a policy, in ``no_policy`` too)."""
     pending = [s for s in plan.trials if not is_finished(s, trial_dir(out, s))]
     skipped = len(plan.trials) - len(pending)
-    untrained = [s for s in pending if not is_trained(out, s)] if trained_only else []
+    states = {s.key: training_state(out, s) for s in pending} if trained_only else {}
+    untrained = [s for s in pending if states.get(s.key, "trained") != "trained"]
+    no_policy = [s for s in untrained if states[s.key] == "no policy"]
     pending = [s for s in pending if s not in untrained]
-    left = f", {len(untrained)} not trained yet and left untrained (--trained-only)" if trained_only else ""
+    left = (f", {len(untrained) - len(no_policy)} not trained yet and {len(no_policy)} finished without a policy to "
+            "evaluate, left as they are (--trained-only)") if trained_only else ""  # fmt: skip
     echo(f"{plan.experiment} ({plan.preset}): {len(plan.trials)} trials, {skipped} already finished, {len(pending)} to run{left}")
+    for spec in no_policy:
+        echo(f"{spec.key}: finished, but its policy.pt is gone: restore it (scripts/restore_policies.py) "
+             f"or delete {trial_dir(out, spec)} to train it again")
     start = time.perf_counter()
     errors: list[str] = []
     if pending:
@@ -231,7 +246,7 @@ def run_locked(plan: ExperimentPlan, out: Path, backend: str, cpus_per_trial: fl
 
     write_result_file(out / f"{plan.experiment}.json", json.dumps(record, indent=2, sort_keys=True) + "\n")
     return {"trials": len(plan.trials), "skipped": skipped, "ran": len(pending), "errors": errors, "wall_s": wall,
-            "untrained": [s.key for s in untrained]}  # fmt: skip
+            "untrained": [s.key for s in untrained], "no_policy": [s.key for s in no_policy]}  # fmt: skip
 
 
 def _record(out: Path, plan: ExperimentPlan) -> dict[str, Any]:
