@@ -215,6 +215,11 @@ def test_transfer_puts_the_reference_policies_beside_the_transferred_policy_at_e
     kept = json.loads(next(tmp_path.glob("references/heuristic-n6-s0-e2-*.json")).read_text())
     assert kept["per_episode"]["cfe"] == pytest.approx(direct["cfe"].tolist())
     assert "reference" not in (tmp_path / "transfer.csv").read_text()
+    refs = read(tmp_path / "transfer_references.csv")  # what the figure draws them from
+    assert {(r["method"], r["trained_uavs"], r["eval_uavs"]) for r in refs} == {
+        (f"{p} (reference)", "4", n) for p in ("random", "heuristic") for n in ("4", "6")}
+    row = next(r for r in refs if r["method"] == "heuristic (reference)" and r["eval_uavs"] == "6")
+    assert float(row["cfe"]) == pytest.approx(float(np.mean(direct["cfe"])))
 
 
 def test_trained_only_evaluates_the_trained_trials_at_new_n_and_trains_nothing(tmp_path, capsys):

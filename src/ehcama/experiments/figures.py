@@ -4,7 +4,8 @@
   band for the 95% bootstrap interval over seeds.
 - ``transfer.png``: the same four panels against the evaluated N (log scale): solid lines are
   the policies trained at the source N and run unchanged, dashed markers the ones trained at
-  that N.
+  that N, grey lines the reference policies at every N (``transfer_references.csv``, when it is
+  there), the yardstick where no policy was trained at that N.
 - ``ablation.png``: CFE of the periodic evaluations against training episodes, one line per
   method, band over seeds.
 - ``scalability_cost.png``: what a score costs: CFE and return of every run trained and evaluated
@@ -33,6 +34,12 @@ COLOURS: dict[str, str] = {
     "ehcama": "tab:red", "dhcama": "tab:blue", "ddpg": "tab:green", "sac": "tab:purple", "hama": "tab:orange",
     "maddpg": "tab:brown", "variant-a": "tab:pink", "variant-b": "tab:cyan",
     "benchmarl-mappo": "tab:olive", "benchmarl-ippo": "tab:gray", "benchmarl-masac": "black",
+}  # fmt: skip
+
+
+REFERENCE_STYLE: dict[str, dict[str, Any]] = {
+    "heuristic (reference)": {"color": "0.35", "ls": "--", "lw": 1.2},
+    "random (reference)": {"color": "0.6", "ls": ":", "lw": 1.2},
 }  # fmt: skip
 
 
@@ -77,6 +84,11 @@ def transfer_figure(csv_path: Path, out: Path) -> Path:
     source = transfer_source(rows)
     moved = group_stats([r for r in rows if r["trained_uavs"] == source], ("method", "eval_uavs"))
     native = group_stats([r for r in rows if r["trained_uavs"] == r["eval_uavs"]], ("method", "eval_uavs"))
+    ref_path = csv_path.with_name(f"{csv_path.stem}_references.csv")
+    ref_rows = [r for r in read_rows(ref_path) if r["trained_uavs"] == source] if ref_path.is_file() else []
+    ref_stats = group_stats(ref_rows, ("method", "eval_uavs"))
+    refs = {p: sorted((st for st in ref_stats if st["method"] == p), key=lambda st: st["eval_uavs"])
+            for p in REFERENCE_STYLE if any(st["method"] == p for st in ref_stats)}  # fmt: skip
     fig, axes = plt.subplots(2, 2, figsize=(10, 7.5))
     for ax, (metric, label) in zip(axes.flat, PANELS, strict=True):
         for method in _methods(rows):
@@ -84,6 +96,9 @@ def transfer_figure(csv_path: Path, out: Path) -> Path:
                   label=f"{method} trained at {int(source)}")  # fmt: skip
             _line(ax, [s for s in native if s["method"] == method], "eval_uavs", metric, method, marker="s",
                   ls="--", mfc="none", label=f"{method} trained at N")  # fmt: skip
+        for policy, stat in refs.items():
+            xs = [st["eval_uavs"] for st in stat]
+            ax.plot(xs, [st[metric][0] for st in stat], label=policy, **REFERENCE_STYLE[policy])
         ax.axvline(source, color="0.5", lw=0.8, ls=":")
         ax.set_xscale("log")
         ax.set_xlabel("number of UAVs N (evaluated)")

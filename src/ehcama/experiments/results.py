@@ -59,6 +59,10 @@ def collect(plan: ExperimentPlan, out: Path) -> tuple[list[dict[str, Any]], list
     return rows, curves, missing, partial
 
 
+REFERENCE_FIELDS: tuple[str, ...] = ("method", "trained_uavs", "eval_uavs", "seed", *METRICS, "eval_episodes")
+"""Columns of ``transfer_references.csv``: the reference policies' rows (see :mod:`.references`)."""
+
+
 def _csv(rows: list[dict[str, Any]], fields: tuple[str, ...]) -> str:
     buf = io.StringIO()
     writer = csv.DictWriter(buf, fieldnames=list(fields), extrasaction="ignore", lineterminator="\n")
@@ -157,8 +161,13 @@ def write_results(plan: ExperimentPlan, out: Path) -> dict[str, Any]:
         paths["curves"] = out / "ablation_curves.csv"
         write_result_file(paths["curves"], _csv(curves, CURVE_FIELDS))
     values = per_episode_values(rows)
-    # the reference policies on the same episodes, in the tables only (they have no training run)
-    shown = rows + reference_rows(plan, rows, out)
+    # the reference policies on the same episodes, in the tables (they have no training run, so
+    # not in the CSV of the trained methods); transfer's figure draws them from a CSV of their own
+    references = reference_rows(plan, rows, out)
+    shown = rows + references
+    if plan.experiment == "transfer":
+        paths["references"] = out / "transfer_references.csv"
+        write_result_file(paths["references"], _csv(references, REFERENCE_FIELDS))
     text = markdown(plan, shown, curves if plan.experiment == "ablation" else []) + rliable_tables(plan, per_episode_values(shown))
     write_result_file(paths["md"], text)
     paths["marl_eval"] = out / "marl_eval.json"
