@@ -233,7 +233,7 @@ def test_trained_only_evaluates_the_trained_trials_at_new_n_and_trains_nothing(t
     assert "--trained-only: left as they are: 1 not trained yet" in out
     rows = read(tmp_path / "transfer.csv")
     assert {(r["trained_uavs"], r["eval_uavs"]) for r in rows} == {("4", "4"), ("4", "6"), ("4", "12")}
-    assert sorted(p.name for p in tmp_path.glob("trials/*")) == [next(tmp_path.glob("trials/*")).name]  # N = 6 never started
+    assert len(list(tmp_path.glob("trials/*"))) == 1  # N = 6 never started
     record = json.loads((tmp_path / "transfer.json").read_text())
     assert record["runs"][-1]["ran"] == 1 and record["runs"][-1]["untrained_left"] == 1
     assert main([*transfer, "--trained-only", "--no-train"]) == 2

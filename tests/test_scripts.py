@@ -120,7 +120,6 @@ def test_commit_trials_commits_finished_trials_and_leaves_held_and_running_ones(
     assert (tmp_path / "hook").read_text() == "held\n"  # no experiment could write it during the commit
     assert prefix + "trials/a-n20-s0/result.json" in files and prefix + "scalability.md" in files
     assert not any(f.startswith((prefix + "trials/b-n20-s0/", prefix + "trials/c-n20-s0/")) for f in files)
-    (free / "result.json").write_text((free / "result.json").read_text())  # unchanged: nothing to commit
     files = commit()  # the lock is free now: its trial lands, the running one still does not
     assert prefix + "trials/b-n20-s0/result.json" in files
     assert not any(f.startswith(prefix + "trials/c-n20-s0/") for f in files)

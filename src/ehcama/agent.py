@@ -138,6 +138,12 @@ def _checkpoint_actor(run_dir: Path, device: str | torch.device, finished: int |
     return cfg, learner.actor, episodes
 
 
+def has_policy(run_dir: Path) -> bool:
+    """Whether a run directory holds a trained policy to load: ``policy.pt``, or the last
+    checkpoint (what :func:`load_actor` reads, and ``policy.pt`` is written from)."""
+    return (Path(run_dir) / POLICY_FILE).is_file() or (Path(run_dir) / "checkpoints" / "last.pt").is_file()
+
+
 def export_policy(run_dir: Path) -> bool:
     """Write ``policy.pt`` of a finished run from its final checkpoint when it has none (a run
     trained before runs wrote it); True when it was written. An unfinished run gets its policy
@@ -160,7 +166,7 @@ def load_actor(run_dir: Path, device: str | torch.device = "cpu") -> tuple[Train
     finished = finished_episodes(run_dir)
     policy, checkpoint = run_dir / POLICY_FILE, run_dir / "checkpoints" / "last.pt"
     if not policy.is_file() or (finished is None and checkpoint.is_file()):
-        if not checkpoint.is_file():
+        if not has_policy(run_dir):
             raise NoTrainedPolicy(f"{run_dir} holds no trained policy: checkpoints/last.pt does not exist, nor {POLICY_FILE}")
         return _checkpoint_actor(run_dir, device, finished)[:2]
     actor = build_learner(cfg).actor.to(device)

@@ -343,8 +343,6 @@ def experiment(experiment: str, preset_name: str, out: Path | None, methods: str
         transfer_from=transfer_from, overrides=_parse_overrides(overrides) or None,
     )  # fmt: skip
     out = out if out is not None else Path("results") / preset_name
-    if no_train and trained_only:
-        _fail("--no-train evaluates nothing and --trained-only evaluates the trained trials: give one of them")
     for flag, given in (("--no-train", no_train), ("--trained-only", trained_only)):
         if given and not (out / "trials").is_dir():
             _fail(f"{flag} works on the trials in --out, and {out} holds none")

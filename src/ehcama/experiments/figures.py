@@ -34,13 +34,9 @@ COLOURS: dict[str, str] = {
     "ehcama": "tab:red", "dhcama": "tab:blue", "ddpg": "tab:green", "sac": "tab:purple", "hama": "tab:orange",
     "maddpg": "tab:brown", "variant-a": "tab:pink", "variant-b": "tab:cyan",
     "benchmarl-mappo": "tab:olive", "benchmarl-ippo": "tab:gray", "benchmarl-masac": "black",
+    "heuristic (reference)": "0.35", "random (reference)": "0.6",
 }  # fmt: skip
-
-
-REFERENCE_STYLE: dict[str, dict[str, Any]] = {
-    "heuristic (reference)": {"color": "0.35", "ls": "--", "lw": 1.2},
-    "random (reference)": {"color": "0.6", "ls": ":", "lw": 1.2},
-}  # fmt: skip
+REFERENCE_STYLE: dict[str, dict[str, Any]] = {"heuristic (reference)": {"ls": "--"}, "random (reference)": {"ls": ":"}}
 
 
 def _methods(rows: list[dict[str, Any]]) -> list[str]:
@@ -86,9 +82,7 @@ def transfer_figure(csv_path: Path, out: Path) -> Path:
     native = group_stats([r for r in rows if r["trained_uavs"] == r["eval_uavs"]], ("method", "eval_uavs"))
     ref_path = csv_path.with_name(f"{csv_path.stem}_references.csv")
     ref_rows = [r for r in read_rows(ref_path) if r["trained_uavs"] == source] if ref_path.is_file() else []
-    ref_stats = group_stats(ref_rows, ("method", "eval_uavs"))
-    refs = {p: sorted((st for st in ref_stats if st["method"] == p), key=lambda st: st["eval_uavs"])
-            for p in REFERENCE_STYLE if any(st["method"] == p for st in ref_stats)}  # fmt: skip
+    refs = group_stats(ref_rows, ("method", "eval_uavs"))
     fig, axes = plt.subplots(2, 2, figsize=(10, 7.5))
     for ax, (metric, label) in zip(axes.flat, PANELS, strict=True):
         for method in _methods(rows):
@@ -96,9 +90,9 @@ def transfer_figure(csv_path: Path, out: Path) -> Path:
                   label=f"{method} trained at {int(source)}")  # fmt: skip
             _line(ax, [s for s in native if s["method"] == method], "eval_uavs", metric, method, marker="s",
                   ls="--", mfc="none", label=f"{method} trained at N")  # fmt: skip
-        for policy, stat in refs.items():
-            xs = [st["eval_uavs"] for st in stat]
-            ax.plot(xs, [st[metric][0] for st in stat], label=policy, **REFERENCE_STYLE[policy])
+        for policy, style in REFERENCE_STYLE.items():
+            if any(s["method"] == policy for s in refs):
+                _line(ax, [s for s in refs if s["method"] == policy], "eval_uavs", metric, policy, label=policy, lw=1.2, **style)
         ax.axvline(source, color="0.5", lw=0.8, ls=":")
         ax.set_xscale("log")
         ax.set_xlabel("number of UAVs N (evaluated)")

@@ -59,7 +59,7 @@ def collect(plan: ExperimentPlan, out: Path) -> tuple[list[dict[str, Any]], list
     return rows, curves, missing, partial
 
 
-REFERENCE_FIELDS: tuple[str, ...] = ("method", "trained_uavs", "eval_uavs", "seed", *METRICS, "eval_episodes")
+REFERENCE_FIELDS: tuple[str, ...] = tuple(f for f in ROW_FIELDS if f not in ("train_episodes", "train_wall_s", "eval_wall_s"))
 """Columns of ``transfer_references.csv``: the reference policies' rows (see :mod:`.references`)."""
 
 

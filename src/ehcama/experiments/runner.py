@@ -200,6 +200,7 @@ def training_state(out: Path, spec: TrialSpec) -> str:
     it at more team sizes (``policy.pt``, or the final checkpoint it is written from); ``"no
     policy"``: it finished, but its policy is gone (a trial that predates ``policy.pt`` whose
     checkpoints stayed on another machine); ``"untrained"``: it has not finished training."""
+    from ehcama.agent import has_policy
     from ehcama.experiments.peers import PEER_FILE, POLICY_FILE, is_peer
 
     run = trial_dir(out, spec) / "run"
@@ -207,7 +208,7 @@ def training_state(out: Path, spec: TrialSpec) -> str:
         return "trained" if (run / PEER_FILE).is_file() and (run / POLICY_FILE).is_file() else "untrained"
     if not (run / "eval.json").is_file():
         return "untrained"
-    return "trained" if (run / POLICY_FILE).is_file() or (run / "checkpoints" / "last.pt").is_file() else "no policy"
+    return "trained" if has_policy(run) else "no policy"
 
 
 def run_locked(plan: ExperimentPlan, out: Path, backend: str, cpus_per_trial: float, gpus_per_trial: float,
