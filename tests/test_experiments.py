@@ -193,6 +193,36 @@ def test_result_files_hold_the_few_seed_statistics_of_every_episode(tmp_path):
     assert "reference" not in (tmp_path / "scalability.csv").read_text()  # the CSV holds trained methods only
 
 
+def test_a_cell_over_one_seed_says_it_has_no_interval():
+    """A bootstrap over one seed has no spread: the tables say so rather than print [x, x]."""
+    from ehcama.evaluation import METRICS
+    from ehcama.experiments.results import markdown, per_episode_values, rliable_tables
+
+    plan = make_plan("scalability", "smoke", methods=("ehcama", "sac"), uavs=(4, 6), seeds=(0, 1))
+    rng = np.random.default_rng(0)
+
+    def row(method, n, seed):
+        per_episode = {m: rng.uniform(size=8).tolist() for m in METRICS}
+        return {"method": method, "trained_uavs": n, "eval_uavs": n, "seed": seed,
+                **{m: float(np.mean(v)) for m, v in per_episode.items()}, "per_episode": per_episode}  # fmt: skip
+
+    # N = 4: two seeds of each method; N = 6: one seed of EHCAMA, two of SAC
+    rows = [row(m, 4, s) for m in ("ehcama", "sac") for s in (0, 1)] + [row("ehcama", 6, 0)] + [row("sac", 6, s) for s in (0, 1)]
+    md = markdown(plan, rows, [])
+    one = next(line for line in md.splitlines() if line.startswith("| ehcama | 6 | 6 | 1 |"))
+    assert one.count("(1 seed: no interval)") == one.count("|") - 5 and "[" not in one  # every metric cell
+    assert next(line for line in md.splitlines() if line.startswith("| ehcama | 4 | 4 | 2 |")).count("[") == one.count("|") - 5
+    by_n = md.split("CFE against N:")[1]
+    ehcama = next(line for line in by_n.splitlines() if line.startswith("| ehcama |"))
+    assert ehcama.count("[") == 1 and ehcama.endswith("(1 seed: no interval) |")
+    stats = rliable_tables(plan, per_episode_values(rows))
+    sac6 = next(line for line in stats.splitlines() if line.startswith("| sac | 6 | 6 | 2 x 8 |"))
+    assert "[" in sac6.split("|")[5] and sac6.split("|")[7].strip().endswith("(1 seed: no interval)")  # IQM has 2 seeds, P pairs with 1
+    ehcama6 = next(line for line in stats.splitlines() if line.startswith("| ehcama | 6 | 6 | 1 x 8 |"))
+    assert ehcama6.split("|")[5].strip().endswith("(1 seed: no interval)")
+    assert "[" in next(line for line in stats.splitlines() if line.startswith("| sac | 4 | 4 | 2 x 8 |")).split("|")[7]
+
+
 def test_transfer_puts_the_reference_policies_beside_the_transferred_policy_at_every_n(tmp_path):
     from ehcama.envs.policies import make_policy
     from ehcama.evaluation import run_episodes

@@ -101,20 +101,25 @@ def label(method: str) -> str:
     return f"{method} (peer)" if is_peer(method) else method
 
 
-def _cell(stat: tuple[float, float, float]) -> str:
+def _cell(stat: tuple[float, float, float], seeds: int = 2) -> str:
+    """``mean [low, high]``; over one seed a bootstrap over seeds has no spread, so the cell
+    says so instead of showing a zero-width interval."""
+    if seeds < 2:
+        return f"{stat[0]:.3f} (1 seed: no interval)"
     return f"{stat[0]:.3f} [{stat[1]:.3f}, {stat[2]:.3f}]"
 
 
 def _cfe_by_n(rows: list[dict[str, Any]], plan: ExperimentPlan, title: str) -> str:
     """One row per method (then the reference policies, where ``rows`` hold them), one column per
     evaluated N: CFE, mean over seeds [95% interval]."""
-    stats = {(g["method"], int(g["eval_uavs"])): g["cfe"] for g in group_stats(rows, ("method", "eval_uavs"), ("cfe",))}
+    groups = {(g["method"], int(g["eval_uavs"])): g for g in group_stats(rows, ("method", "eval_uavs"), ("cfe",))}
+    stats = {k: _cell(g["cfe"], g["seeds"]) for k, g in groups.items()}
     ns = sorted({n for _, n in stats})
     lines = [f"{title}:\n", "| method | " + " | ".join(f"N = {n}" for n in ns) + " |",
              "|---|" + "---:|" * len(ns)]  # fmt: skip
     for method in (*plan.methods, *map(reference_label, REFERENCE_POLICIES)):
         if any(m == method for m, _ in stats):
-            lines.append(f"| {label(method)} | " + " | ".join(_cell(stats[method, n]) if (method, n) in stats else "" for n in ns) + " |")
+            lines.append(f"| {label(method)} | " + " | ".join(stats.get((method, n), "") for n in ns) + " |")
     return "\n".join(lines) + "\n"
 
 
@@ -124,7 +129,7 @@ def markdown(plan: ExperimentPlan, rows: list[dict[str, Any]], curves: list[dict
     head = ("| method | trained N | evaluated N | seeds | " + " | ".join(TABLE_METRICS) + " |\n"
             + "|---|---:|---:|---:|" + "---|" * len(TABLE_METRICS) + "\n")  # fmt: skip
     lines = [f"| {label(g['method'])} | {int(g['trained_uavs'])} | {int(g['eval_uavs'])} | {g['seeds']} | "
-             + " | ".join(_cell(g[m]) for m in TABLE_METRICS) + " |"
+             + " | ".join(_cell(g[m], g["seeds"]) for m in TABLE_METRICS) + " |"
              for g in group_stats(rows, ("method", "trained_uavs", "eval_uavs"))]  # fmt: skip
     text = (f"{plan.experiment}, preset {plan.preset}: mean over seeds [95% bootstrap interval over seeds]; "
             "each seed's value is the mean over its evaluation episodes (mean action).\n\n" + head + "\n".join(lines) + "\n")  # fmt: skip
@@ -147,7 +152,7 @@ def markdown(plan: ExperimentPlan, rows: list[dict[str, Any]], curves: list[dict
             end = [c["cfe"] for c in final if c["method"] == method]
             avg = [sum(v) / len(v) for (m, _), v in curve_cfe.items() if m == method]  # each seed's mean over its curve
             if end:
-                text += f"| {label(method)} | {len(end)} | {_cell(bootstrap_ci(end))} | {_cell(bootstrap_ci(avg))} |\n"
+                text += f"| {label(method)} | {len(end)} | {_cell(bootstrap_ci(end), len(end))} | {_cell(bootstrap_ci(avg), len(avg))} |\n"
     return text
 
 
@@ -240,10 +245,10 @@ def rliable_tables(plan: ExperimentPlan, values: dict[tuple[str, int, int, int],
                 probs.append("")
                 continue
             p = improvement_probabilities(matrices[m][ref], {method: other})[method]
-            probs.append(_cell(p))
+            probs.append(_cell(p, min(len(matrices[m][ref]), len(other))))
         shape = matrices[metrics[0]][k].shape
         text += (f"| {label(method)} | {trained} | {n} | {shape[0]} x {shape[1]} | "
-                 + " | ".join(_cell(iqm[m][f"{k}"]) for m in metrics) + " | " + " | ".join(probs) + " |\n")  # fmt: skip
+                 + " | ".join(_cell(iqm[m][f"{k}"], shape[0]) for m in metrics) + " | " + " | ".join(probs) + " |\n")  # fmt: skip
     return text
 
 
