@@ -19,6 +19,9 @@ run scalability --out "$out-sac-wall" --uavs 20 --methods sac --seeds 0,1,2 --se
 run scalability --out "$out" --uavs 20 --methods ehcama,dhcama,variant-a,hama,maddpg --seeds 3,4
 run ablation --out "$out"
 run scalability --out "$out" --uavs 20
+# N = 50: the runs of about an hour first; DHCAMA's take 4-5 core-hours while its swarm piles up
+run scalability --out "$out" --uavs 50 --methods ehcama,hama,sac --seeds 0,1,2
+run scalability --out "$out" --uavs 50 --methods dhcama --seeds 0,1,2
 run scalability --out "$out"
 run transfer --out "$out"
 exit $failed
