@@ -196,7 +196,7 @@ def test_result_files_hold_the_few_seed_statistics_of_every_episode(tmp_path):
 def test_a_cell_over_one_seed_says_it_has_no_interval():
     """A bootstrap over one seed has no spread: the tables say so rather than print [x, x]."""
     from ehcama.evaluation import METRICS
-    from ehcama.experiments.results import markdown, per_episode_values, rliable_tables
+    from ehcama.experiments.results import TABLE_METRICS, markdown, per_episode_values, rliable_tables
 
     plan = make_plan("scalability", "smoke", methods=("ehcama", "sac"), uavs=(4, 6), seeds=(0, 1))
     rng = np.random.default_rng(0)
@@ -210,8 +210,8 @@ def test_a_cell_over_one_seed_says_it_has_no_interval():
     rows = [row(m, 4, s) for m in ("ehcama", "sac") for s in (0, 1)] + [row("ehcama", 6, 0)] + [row("sac", 6, s) for s in (0, 1)]
     md = markdown(plan, rows, [])
     one = next(line for line in md.splitlines() if line.startswith("| ehcama | 6 | 6 | 1 |"))
-    assert one.count("(1 seed: no interval)") == one.count("|") - 5 and "[" not in one  # every metric cell
-    assert next(line for line in md.splitlines() if line.startswith("| ehcama | 4 | 4 | 2 |")).count("[") == one.count("|") - 5
+    assert one.count("(1 seed: no interval)") == len(TABLE_METRICS) and "[" not in one  # every metric cell
+    assert next(line for line in md.splitlines() if line.startswith("| ehcama | 4 | 4 | 2 |")).count("[") == len(TABLE_METRICS)
     by_n = md.split("CFE against N:")[1]
     ehcama = next(line for line in by_n.splitlines() if line.startswith("| ehcama |"))
     assert ehcama.count("[") == 1 and ehcama.endswith("(1 seed: no interval) |")

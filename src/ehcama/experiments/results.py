@@ -101,7 +101,7 @@ def label(method: str) -> str:
     return f"{method} (peer)" if is_peer(method) else method
 
 
-def _cell(stat: tuple[float, float, float], seeds: int = 2) -> str:
+def _cell(stat: tuple[float, float, float], seeds: int) -> str:
     """``mean [low, high]``; over one seed a bootstrap over seeds has no spread, so the cell
     says so instead of showing a zero-width interval."""
     if seeds < 2:
