@@ -196,7 +196,12 @@ def test_result_files_hold_the_few_seed_statistics_of_every_episode(tmp_path):
 def test_a_cell_over_one_seed_says_it_has_no_interval():
     """A bootstrap over one seed has no spread: the tables say so rather than print [x, x]."""
     from ehcama.evaluation import METRICS
-    from ehcama.experiments.results import TABLE_METRICS, markdown, per_episode_values, rliable_tables
+    from ehcama.experiments.results import (
+        TABLE_METRICS,
+        markdown,
+        per_episode_values,
+        rliable_tables,
+    )
 
     plan = make_plan("scalability", "smoke", methods=("ehcama", "sac"), uavs=(4, 6), seeds=(0, 1))
     rng = np.random.default_rng(0)
