@@ -158,6 +158,70 @@ def test_local_backend_writes_the_result_files_and_skips_finished_trials(tmp_pat
     assert [r["ran"] for r in record["runs"]] == [4, 0]
 
 
+def test_a_grid_run_in_pieces_keeps_the_tables_of_the_whole_grid(tmp_path, capsys, monkeypatch):
+    from ehcama.experiments import runner
+
+    common = ["experiment", "scalability", "--preset", "smoke", "--uavs", "4", "--backend", "local", "--out", str(tmp_path)]
+    seen = []  # what the tables held when each trial started: they follow the grid as it runs
+    real = runner.execute_trial
+
+    def note_tables(spec, trial_dir, threads=0):
+        path = tmp_path / "scalability.csv"
+        seen.append((spec.method, spec.seed, sorted((r["method"], r["seed"]) for r in read(path)) if path.is_file() else None))
+        return real(spec, trial_dir, threads=threads)
+
+    monkeypatch.setattr(runner, "execute_trial", note_tables)
+    assert main([*common, "--methods", "sac", "--seeds", "0,1"]) == 0
+    assert seen == [("sac", 0, None), ("sac", 1, [("sac", "0")])]
+    capsys.readouterr()
+    assert main([*common, "--methods", "ddpg", "--seeds", "0"]) == 0  # another piece: the tables keep the first
+    out = capsys.readouterr().out
+    assert "1 trials, 0 already finished, 1 to run" in out and "2 more trials, 0 of them not finished" in out
+    assert sorted((r["method"], r["seed"]) for r in read(tmp_path / "scalability.csv")) == [("ddpg", "0"), ("sac", "0"), ("sac", "1")]
+    assert seen[-1][2] == [("sac", "0"), ("sac", "1")]
+    md = (tmp_path / "scalability.md").read_text()
+    assert "| sac | 4 | 4 | 2 |" in md and "| ddpg | 4 | 4 | 1 |" in md
+    record = json.loads((tmp_path / "scalability.json").read_text())
+    assert record["plan"]["methods"] == ["sac", "ddpg"] and record["plan"]["seeds"] == [0, 1] and len(record["plan"]["trials"]) == 3
+    assert [r["ran"] for r in record["runs"]] == [2, 1]  # every run of the grid, not only the last
+    # --no-train of a piece rewrites the whole grid's tables too (ddpg's seed 1 was never asked for: not in them)
+    assert main([*common, "--methods", "ddpg", "--seeds", "1", "--no-train"]) == 2
+    assert "--no-train: none of the 1 trials" in capsys.readouterr().err
+    assert main([*common, "--methods", "sac", "--seeds", "0", "--no-train"]) == 0
+    out = capsys.readouterr().out
+    assert "2 more trials, 0 of them not finished" in out and "the results of the 1 finished trials of 1; 0 not finished" in out
+    assert len(read(tmp_path / "scalability.csv")) == 3
+    # another configuration into the same directory is not mixed into the tables: they cover it alone, and say so
+    assert main([*common, "--methods", "sac", "--seeds", "0", "--set", "lr=0.002"]) == 0
+    out = capsys.readouterr().out
+    assert "records a scalability of another configuration" in out and "more trials" not in out
+    assert [(r["method"], r["seed"]) for r in read(tmp_path / "scalability.csv")] == [("sac", "0")]
+    record = json.loads((tmp_path / "scalability.json").read_text())
+    assert record["plan"]["overrides"] == {"lr": 0.002} and [r["ran"] for r in record["runs"]] == [1]
+
+
+def test_merged_plans_are_the_union_of_the_pieces_under_the_budget():
+    from ehcama.experiments.plan import merge_plans
+
+    piece = make_plan("scalability", "converged", methods=("hama", "dhcama"), uavs=(50,), seeds=(0, 1, 2))
+    grid = make_plan("scalability", "converged", seeds=(0, 1, 2, 3, 4))
+    merged = merge_plans(piece.to_dict(), grid)
+    assert merged is not None and [t.key for t in merged.trials] == [t.key for t in grid.trials]  # a piece of it: the grid
+    both = merge_plans(piece.to_dict(), make_plan("scalability", "converged", methods=("sac",), uavs=(20,), seeds=(0,)))
+    assert both is not None and both.methods == ("hama", "dhcama", "sac") and both.uavs == (50, 20)
+    # the trials of both pieces, not the grid over their union (SAC at N = 50, HAMA at N = 20: neither asked for them)
+    assert [(t.method, t.uavs, t.seed) for t in both.trials] == [
+        ("hama", 50, 0), ("hama", 50, 1), ("hama", 50, 2), ("dhcama", 50, 0), ("dhcama", 50, 1), ("dhcama", 50, 2), ("sac", 20, 0)]
+    assert [t.key for t in both.trials[:6]] == [t.key for t in piece.trials]
+    ablation = make_plan("ablation", "converged", methods=("variant-b",), seeds=(4,))
+    full = merge_plans(ablation.to_dict(), make_plan("ablation", "converged"))
+    assert full is not None and len(full.trials) == 4 * 5
+    other = make_plan("scalability", "converged", methods=("sac",), uavs=(20,), seeds=(0,), overrides={"lr": 3e-4})
+    assert merge_plans(piece.to_dict(), other) is None  # other overrides: not pieces of one grid
+    assert merge_plans(piece.to_dict(), make_plan("scalability", "quick", methods=("sac",), uavs=(20,), seeds=(0,))) is None
+    assert merge_plans({"plan": "not one"}, grid) is None
+
+
 def test_result_files_hold_the_few_seed_statistics_of_every_episode(tmp_path):
     from scipy import stats
 
@@ -288,12 +352,17 @@ def test_trained_only_evaluates_the_trained_trials_at_new_n_and_trains_nothing(t
 # ---------------------------------------------------------------- the real Ray path, the CLI and the figures
 @pytest.mark.slow
 @pytest.mark.xdist_group("ray")  # one Ray cluster at a time: see tests/test_faults.py
-def test_smoke_experiments_through_ray_share_runs_and_redraw_from_files(tmp_path, capsys):
+def test_smoke_experiments_through_ray_share_runs_and_redraw_from_files(tmp_path, capsys, monkeypatch):
     pytest.importorskip("ray")
+    import ehcama.experiments as experiments
+
     out = tmp_path / "exp"
     common = ["--preset", "smoke", "--out", str(out), "--seeds", "0"]
+    real, writes = experiments.write_results, []
+    monkeypatch.setattr(experiments, "write_results", lambda plan, where: writes.append(plan.experiment) or real(plan, where))
     assert main(["experiment", "scalability", "--methods", "ehcama,maddpg", "--uavs", "4,6", *common]) == 0
     assert "4 to run" in capsys.readouterr().out
+    assert writes == ["scalability"] * 5  # after each of the 4 trials, as Tune reports it, and at the end
     assert main(["experiment", "transfer", "--methods", "ehcama", "--uavs", "4,6", "--large", "12", *common]) == 0
     assert "2 trials, 1 already finished, 1 to run" in capsys.readouterr().out  # N = 6 reused; N = 4 gains evaluations
     rows = read(out / "transfer.csv")

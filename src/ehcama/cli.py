@@ -352,6 +352,10 @@ def experiment(experiment: str, preset_name: str, out: Path | None, methods: str
     click.echo((out / f"{plan.experiment}.md").read_text())
     for path in (*results["paths"].values(), *summary["figures"]):
         click.echo(f"wrote {path}")
+    if results["recorded"]:
+        click.echo(f"the result files cover the {plan.experiment} of this command and of the earlier runs recorded in "
+                   f"{out / (plan.experiment + '.json')}: {results['recorded']} more trials, "
+                   f"{len(results['missing_recorded'])} of them not finished")  # fmt: skip
     if no_train:
         partial = f" ({len(results['partial'])} of them partly evaluated: their rows are in the tables)" if results["partial"] else ""
         click.echo(f"--no-train: the results of the {summary['skipped']} finished trials of {summary['trials']}; "

@@ -23,7 +23,8 @@ that the whole scalability grid fits a 2-core CPU):
   teams). Only N = 20 has every method, 5 seeds (the peers 3); N = 50 trains EHCAMA, DHCAMA, HAMA
   and SAC with 3 seeds; transfer evaluates the N = 20 policies at 10 to 1000 UAVs, next to the
   N = 50 ones trained there. Several hours of 2 cores: run it in pieces (``--methods``,
-  ``--seeds``, ``--uavs``) into one ``--out``; the whole plan then skips what is finished.
+  ``--seeds``, ``--uavs``) into one ``--out``; the whole plan then skips what is finished, and
+  each piece's result files cover every piece run there (:func:`merge_plans`).
 - ``smoke``: the ``smoke`` training preset, N in {4, 6}, transfer to 12, one seed (two for the
   ablation band); seconds per trial, for tests.
 """
@@ -32,7 +33,7 @@ from __future__ import annotations
 
 import hashlib
 import json
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from typing import Any
 
 from ehcama.algos import METHODS, get_method
@@ -171,11 +172,14 @@ class ExperimentPlan:
     seeds: tuple[int, ...]
     transfer_from: int
     trials: tuple[TrialSpec, ...]
+    overrides: dict[str, Any] = field(default_factory=dict)
+    """The ``--set`` fields every trial's config takes (already in the trials' configs)."""
 
     def to_dict(self) -> dict[str, Any]:
         return {"experiment": self.experiment, "preset": self.preset, "methods": list(self.methods),
                 "uavs": list(self.uavs), "large": list(self.large), "seeds": list(self.seeds),
-                "transfer_from": self.transfer_from, "trials": [t.key for t in self.trials]}  # fmt: skip
+                "transfer_from": self.transfer_from, "overrides": dict(self.overrides),
+                "trials": [t.key for t in self.trials]}  # fmt: skip
 
 
 def _ints(name: str, values: Any, low: int) -> tuple[int, ...]:
@@ -206,8 +210,13 @@ def make_plan(
     seeds: tuple[int, ...] | None = None,
     transfer_from: int | None = None,
     overrides: dict[str, Any] | None = None,
+    strict: bool = True,
 ) -> ExperimentPlan:
     """The trials of ``experiment`` at ``preset_name``; ``None`` takes the preset's value.
+
+    ``strict=False`` drops, instead of refusing, what the options name and the budget does not
+    train (a method at a team size where the budget trains others): :func:`merge_plans` builds
+    the union of pieces that were each valid on their own.
 
     Raises:
         ValueError: one line naming the bad option and the accepted values.
@@ -279,9 +288,53 @@ def make_plan(
                    if (m, n) not in trained and (given_methods or not any(k == n for _, k in trained))]  # fmt: skip
     else:  # ablation and transfer train at the source N only (transfer's other N are evaluations)
         missing = [(m, source) for m in methods if (m, source) not in trained] if transfer_from is not None else []
-    if missing:
+    if missing and strict:
         at = "; ".join(f"at N = {n} it trains {', '.join(budget.only[n]) or 'nothing'}" for n in sorted({n for _, n in missing}) if n in budget.only)
         raise ValueError(f"the {preset_name} budget does not train {', '.join(f'{m} at N = {n}' for m, n in missing)} "
                          f"({at or 'with these seeds'}); choose other --methods, --uavs, --transfer-from or --seeds")
-    return ExperimentPlan(experiment, preset_name, methods, uavs, large, seeds, source, tuple(trials))
+    return ExperimentPlan(experiment, preset_name, methods, uavs, large, seeds, source, tuple(trials), dict(overrides or {}))
+
+
+def _union(new: tuple[Any, ...], recorded: tuple[Any, ...]) -> tuple[Any, ...]:
+    """Both tuples' values once each: in ``new``'s order when it holds all of ``recorded``, else
+    in ``recorded``'s followed by what only ``new`` has (a piece adds to the end of the tables)."""
+    base, rest = (new, recorded) if set(new) >= set(recorded) else (recorded, new)
+    return (*base, *(v for v in rest if v not in base))
+
+
+def merge_plans(recorded: dict[str, Any], plan: ExperimentPlan) -> ExperimentPlan | None:
+    """The plan of everything an experiment has run into one directory: ``plan`` and
+    ``recorded`` (an earlier plan of the same experiment there, as :meth:`ExperimentPlan.to_dict`
+    wrote it in the experiment's record) merged, so that a grid run in pieces (``--methods``,
+    ``--uavs``, ``--seeds``) has result files of the whole grid after each piece.
+
+    Its trials are those of both plans (each once, evaluated at every team size either plan
+    asks of it), in the order of the grid over the union of their methods, team sizes and
+    seeds, which it also lists. None when the two are not pieces of one grid: another
+    experiment, preset or transfer source, other overrides (the recorded trials' keys are then
+    not among the grid's), or a record that is not a plan.
+    """
+    try:
+        same = (recorded["experiment"], recorded["preset"], int(recorded["transfer_from"])) == (
+            plan.experiment, plan.preset, plan.transfer_from)  # fmt: skip
+        methods, keys = tuple(str(m) for m in recorded["methods"]), {str(k) for k in recorded["trials"]}
+        uavs, large, seeds = (tuple(int(v) for v in recorded[k]) for k in ("uavs", "large", "seeds"))
+    except (KeyError, TypeError, ValueError):
+        return None
+    if not same:
+        return None
+    try:
+        merged = make_plan(
+            plan.experiment, plan.preset, methods=_union(plan.methods, methods),
+            uavs=None if plan.experiment == "ablation" else _union(plan.uavs, uavs),
+            large=_union(plan.large, large) if plan.experiment == "transfer" else None, seeds=_union(plan.seeds, seeds),
+            transfer_from=None if plan.experiment == "scalability" else plan.transfer_from,
+            overrides=plan.overrides or None, strict=False,
+        )  # fmt: skip
+    except ValueError:  # e.g. a method no longer registered
+        return None
+    wanted = keys | {t.key for t in plan.trials}
+    if not wanted <= {t.key for t in merged.trials}:
+        return None
+    return replace(merged, trials=tuple(t for t in merged.trials if t.key in wanted))
 

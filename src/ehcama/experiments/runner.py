@@ -18,13 +18,13 @@ import json
 import math
 import os
 import time
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator
 from contextlib import contextmanager
 from pathlib import Path
 from typing import Any
 
 from ehcama import __version__
-from ehcama.experiments.plan import ExperimentPlan, TrialSpec
+from ehcama.experiments.plan import ExperimentPlan, TrialSpec, merge_plans
 from ehcama.experiments.trial import execute_trial, is_finished, store_result
 from ehcama.locks import DirectoryLock
 
@@ -57,14 +57,18 @@ def _error_line(key: str, exc: BaseException) -> str:
     return f"{key}: {type(exc).__name__}: {lines[-1] if lines else ''}"
 
 
-def _run_local(pending: list[TrialSpec], out: Path, threads: int) -> list[str]:
-    """The same trials in this process, one after another (``backend="local"``: no Ray)."""
+def _run_local(pending: list[TrialSpec], out: Path, threads: int, on_result: Callable[[], None] | None = None) -> list[str]:
+    """The same trials in this process, one after another (``backend="local"``: no Ray);
+    ``on_result`` is called after each trial that finished."""
     errors = []
     for spec in pending:
         try:
             execute_trial(spec, trial_dir(out, spec), threads=threads)
         except Exception as exc:  # report every failed trial, keep the others
             errors.append(_error_line(spec.key, exc))
+            continue
+        if on_result is not None:
+            on_result()
     return errors
 
 
@@ -92,9 +96,25 @@ def _connect(ray: Any, address: str | None, verbose: int) -> None:
 
 
 def _run_tune(pending: list[TrialSpec], out: Path, name: str, cpus: float, gpus: float, address: str | None,
-              max_concurrent: int, verbose: int) -> list[str]:  # fmt: skip
+              max_concurrent: int, verbose: int, on_result: Callable[[], None] | None = None) -> list[str]:  # fmt: skip
     ray = _import_ray()
     from ray import tune
+
+    class StoreEachResult(tune.Callback):  # type: ignore[misc]
+        """In the driver, as each trial reports: its result into its trial directory (a node
+        without shared storage has written it only there), then ``on_result``, so that the
+        result files follow the grid while it runs instead of only at its end."""
+
+        def on_trial_result(self, iteration: int, trials: Any, trial: Any, result: dict[str, Any], **info: Any) -> None:
+            key = (trial.config or {}).get("trial")
+            if key not in specs or "result_json" not in result:
+                return
+            try:
+                store_result(trial_dir(out, TrialSpec.from_dict(specs[key])), json.loads(result["result_json"]))
+            except ValueError:  # its directory still held by a lost worker: reported after the grid
+                return
+            if on_result is not None:
+                on_result()
 
     address = address or os.environ.get("RAY_ADDRESS") or None
     _connect(ray, address, verbose)
@@ -114,7 +134,8 @@ def _run_tune(pending: list[TrialSpec], out: Path, name: str, cpus: float, gpus:
                      "gpus": gpus},
         tune_config=tune.TuneConfig(max_concurrent_trials=max_concurrent or None, trial_dirname_creator=lambda t: t.config["trial"]),
         run_config=tune.RunConfig(name=name, storage_path=str((out / "ray").resolve()), verbose=verbose,
-                                  failure_config=tune.FailureConfig(max_failures=TRIAL_RETRIES)),
+                                  failure_config=tune.FailureConfig(max_failures=TRIAL_RETRIES),
+                                  callbacks=[StoreEachResult()]),
     )  # fmt: skip
     grid = tuner.fit()
     errors = []
@@ -213,10 +234,17 @@ def training_state(out: Path, spec: TrialSpec) -> str:
 
 def run_locked(plan: ExperimentPlan, out: Path, backend: str, cpus_per_trial: float, gpus_per_trial: float,
                address: str | None, max_concurrent: int, verbose: int, echo: Any,
-               trained_only: bool = False) -> dict[str, Any]:  # fmt: skip
+               trained_only: bool = False, on_result: Callable[[ExperimentPlan], None] | None = None) -> dict[str, Any]:  # fmt: skip
     """:func:`run_plan` for a caller that holds ``out``'s lock. ``trained_only``: run only the
     trials whose training has finished (evaluations at new team sizes), and leave the others,
-    counted in ``untrained`` (with those that finished without a policy, in ``no_policy`` too)."""
+    counted in ``untrained`` (with those that finished without a policy, in ``no_policy`` too).
+
+    The experiment's record (``out/<experiment>.json``) gains this run; its plan becomes this
+    plan merged with the one recorded there (:func:`results_plan`), returned as ``tables``: what
+    the result files cover. ``on_result(tables)`` is called each time a trial has finished."""
+    tables, previous, notice = results_plan(out, plan)
+    if notice:
+        echo(notice)
     pending = [s for s in plan.trials if not is_finished(s, trial_dir(out, s))]
     skipped = len(plan.trials) - len(pending)
     states = {s.key: training_state(out, s) for s in pending} if trained_only else {}
@@ -229,37 +257,62 @@ def run_locked(plan: ExperimentPlan, out: Path, backend: str, cpus_per_trial: fl
     for spec in no_policy:
         echo(f"{spec.key}: finished, but its policy.pt is gone: restore it (scripts/restore_policies.py) "
              f"or delete {trial_dir(out, spec)} to train it again")
+    each = (lambda: on_result(tables)) if on_result is not None else None
     start = time.perf_counter()
     errors: list[str] = []
     if pending:
         if backend == "local":
-            errors = _run_local(pending, out, max(1, math.floor(cpus_per_trial)))
+            errors = _run_local(pending, out, max(1, math.floor(cpus_per_trial)), each)
         else:
             name = f"{plan.experiment}-{time.strftime('%Y%m%d-%H%M%S')}"
-            errors = _run_tune(pending, out, name, cpus_per_trial, gpus_per_trial, address, max_concurrent, verbose)
+            errors = _run_tune(pending, out, name, cpus_per_trial, gpus_per_trial, address, max_concurrent, verbose, each)
     wall = time.perf_counter() - start
-    record = _record(out, plan)
-    record["runs"].append({"finished": time.strftime("%Y-%m-%dT%H:%M:%S"), "backend": backend, "ran": len(pending),
-                           "skipped": skipped, "errors": errors, "wall_s": round(wall, 1),
-                           "cpus_per_trial": cpus_per_trial, "gpus_per_trial": gpus_per_trial,
-                           **({"untrained_left": len(untrained)} if trained_only else {})})  # fmt: skip
-    from ehcama.experiments.results import write_result_file
-
-    write_result_file(out / f"{plan.experiment}.json", json.dumps(record, indent=2, sort_keys=True) + "\n")
+    write_record(out, tables, previous, {"finished": time.strftime("%Y-%m-%dT%H:%M:%S"), "backend": backend, "ran": len(pending),
+                                         "skipped": skipped, "errors": errors, "wall_s": round(wall, 1),
+                                         "cpus_per_trial": cpus_per_trial, "gpus_per_trial": gpus_per_trial,
+                                         **({"untrained_left": len(untrained)} if trained_only else {})})  # fmt: skip
     return {"trials": len(plan.trials), "skipped": skipped, "ran": len(pending), "errors": errors, "wall_s": wall,
-            "untrained": [s.key for s in untrained], "no_policy": [s.key for s in no_policy]}  # fmt: skip
+            "untrained": [s.key for s in untrained], "no_policy": [s.key for s in no_policy], "tables": tables}  # fmt: skip
 
 
-def _record(out: Path, plan: ExperimentPlan) -> dict[str, Any]:
+def read_record(out: Path, experiment: str) -> dict[str, Any] | None:
+    """The experiment's record in ``out`` (its plan and runs), or None when there is none or it
+    cannot be read (the record is derived: the next run writes it again)."""
+    try:
+        record = json.loads((Path(out) / f"{experiment}.json").read_text())
+    except (OSError, ValueError):
+        return None
+    return record if isinstance(record, dict) else None
+
+
+def results_plan(out: Path, plan: ExperimentPlan) -> tuple[ExperimentPlan, dict[str, Any] | None, str | None]:
+    """What the result files of ``plan``'s experiment in ``out`` cover: ``(plan merged with the
+    plan recorded there, the record whose runs go on, a one-line notice or None)``.
+
+    Every run of an experiment into a directory adds its plan to the recorded one
+    (:func:`~ehcama.experiments.plan.merge_plans`), so a piece of a grid rewrites the tables of
+    the whole grid, never of the piece alone. A record of another configuration (another
+    preset, ``--set`` or ``--transfer-from``) is not merged: the tables then cover ``plan``
+    alone, the record starts again, and the notice says so.
+    """
+    record = read_record(out, plan.experiment)
+    recorded = record.get("plan") if record is not None else None
+    if not isinstance(recorded, dict):
+        return plan, None, None
+    merged = merge_plans(recorded, plan)
+    if merged is None:
+        return plan, None, (f"{out / (plan.experiment + '.json')} records a {plan.experiment} of another configuration (preset, "
+                            "--set or --transfer-from): the result files now cover this command's trials only")  # fmt: skip
+    return merged, record, None
+
+
+def write_record(out: Path, tables: ExperimentPlan, previous: dict[str, Any] | None, run: dict[str, Any]) -> None:
+    """Write the experiment's record: the plan its result files cover, versions, and the runs
+    of ``previous`` (the record that plan was merged from) with ``run`` appended."""
     import torch
 
-    path = out / f"{plan.experiment}.json"
-    runs: list[dict[str, Any]] = []
-    if path.is_file():
-        try:
-            previous = json.loads(path.read_text())
-            if previous.get("plan") == plan.to_dict():
-                runs = list(previous.get("runs", []))
-        except (json.JSONDecodeError, OSError):
-            runs = []
-    return {"plan": plan.to_dict(), "version": __version__, "torch": torch.__version__, "runs": runs}
+    from ehcama.experiments.results import write_result_file
+
+    runs = list(previous.get("runs", [])) if previous is not None and isinstance(previous.get("runs"), list) else []
+    record = {"plan": tables.to_dict(), "version": __version__, "torch": torch.__version__, "runs": [*runs, run]}
+    write_result_file(Path(out) / f"{tables.experiment}.json", json.dumps(record, indent=2, sort_keys=True) + "\n")
