@@ -6,7 +6,8 @@
 # in flight. A trial whose lock is held (being trained, or evaluated at more team sizes by a
 # later experiment: its result.json is then from before) is left for a later pass, and the
 # others' locks are held until they are committed, so that a commit never holds half of a
-# trial's files. Usage: scripts/commit_trials.sh DIR [--loop SECONDS]
+# trial's files; the experiment's result files are also committed alone when they have changed
+# since. Usage: scripts/commit_trials.sh DIR [--loop SECONDS]
 set -uo pipefail  # no -e: one failed git call (a busy index) must not end the loop
 usage="usage: scripts/commit_trials.sh DIR [--loop SECONDS]"
 [[ $# -eq 1 || ($# -eq 3 && $2 == --loop) ]] || { echo "$usage" >&2; exit 2; }
@@ -41,11 +42,17 @@ while true; do
     take "$trial" || continue  # being written (trained, or evaluated at more N): a later pass
     added+=("$(basename "$trial")") paths+=("$trial")
   done
+  results=("$dir"/*.csv "$dir"/*.md "$dir"/*.json "$dir"/*.png "$dir"/reference[s])  # a glob: absent, it expands to nothing
   if ((${#added[@]})); then
-    paths+=("$dir"/*.csv "$dir"/*.md "$dir"/*.json "$dir"/*.png "$dir"/reference[s])  # a glob: absent, it expands to nothing
+    paths+=("${results[@]}")
     # exactly these paths: a trial still running (no result.json yet) is never committed
     git add -- "${paths[@]}" && git commit -q -m "$(basename "$dir") grid: finished trials ${added[*]}" -- "${paths[@]}" \
       && echo "committed ${added[*]}"
+  elif ((${#results[@]})) && [[ -n $(git status --porcelain -- "${results[@]}") ]]; then
+    # the result files alone, rewritten since (the driver rewrites them just after a trial lands,
+    # perhaps after this loop committed the trial; or a --no-train); each is written atomically
+    git add -- "${results[@]}" && git commit -q -m "$(basename "$dir") grid: result files rewritten" -- "${results[@]}" \
+      && echo "committed the result files"
   fi
   release
   ((every > 0)) || break

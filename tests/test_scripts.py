@@ -123,5 +123,12 @@ def test_commit_trials_commits_finished_trials_and_leaves_held_and_running_ones(
     files = commit()  # the lock is free now: its trial lands, the running one still does not
     assert prefix + "trials/b-n20-s0/result.json" in files
     assert not any(f.startswith(prefix + "trials/c-n20-s0/") for f in files)
+    # the result files rewritten after their trial was committed (the driver, a --no-train) land alone
+    (trials.parent / "scalability.md").write_text("table with b\n")
+    files = commit()
+    shown = subprocess.run(["git", "show", "HEAD:" + prefix + "scalability.md"], cwd=repo, capture_output=True, text=True, check=True, timeout=60)
+    assert shown.stdout == "table with b\n" and not any(f.startswith(prefix + "trials/c-n20-s0/") for f in files)
+    commit()  # nothing changed: no commit
     log = subprocess.run(["git", "log", "--format=%s"], cwd=repo, capture_output=True, text=True, check=True, timeout=60)
-    assert log.stdout.split("\n")[:2] == ["x grid: finished trials b-n20-s0", "x grid: finished trials a-n20-s0"]
+    assert log.stdout.split("\n")[:3] == ["x grid: result files rewritten", "x grid: finished trials b-n20-s0",
+                                           "x grid: finished trials a-n20-s0"]  # fmt: skip
