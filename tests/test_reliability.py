@@ -90,6 +90,36 @@ def test_resume_in_process_from_every_checkpoint_is_exact(tmp_path, interrupt_af
     assert rows(part / "metrics.csv") == rows(full / "metrics.csv")
 
 
+def test_logs_replaced_under_a_running_trainer_still_get_every_row(tmp_path):
+    """As ``git stash`` then ``git stash pop`` of a trial's committed logs while its grid runs:
+    each file is replaced by a copy (a new inode) twice; the rows written after land in it."""
+    cfg = replace(preset("smoke"), device="cpu", episodes=16, checkpoint_every=4, eval_every=4, final_eval_episodes=4)
+    full = tmp_path / "full"
+    Trainer(cfg, full, progress=False).train()
+    run = tmp_path / "run"
+    trainer = Trainer(cfg, run, progress=False)
+    original, checkpoints = trainer.checkpoint, []
+
+    def checkpoint_then_replace_the_logs() -> None:
+        original()
+        checkpoints.append(1)
+        if len(checkpoints) == 2:  # a run part-way, with rows and log lines written
+            for name in ("metrics.csv", "eval.csv", "train.log"):
+                path = run / name
+                for _ in range(2):
+                    copy = path.with_suffix(".tmp")
+                    shutil.copy(path, copy)
+                    os.replace(copy, path)
+
+    trainer.checkpoint = checkpoint_then_replace_the_logs  # type: ignore[method-assign]
+    trainer.train()
+    assert len(checkpoints) >= 3
+    for name in ("metrics.csv", "eval.csv"):
+        assert rows(run / name) == rows(full / name) and len(rows(run / name)) >= 4
+    lines = (run / "train.log").read_text().splitlines()
+    assert len(lines) == len((full / "train.log").read_text().splitlines()) and "final evaluation" in lines[-1]
+
+
 def test_resume_without_the_replay_continues_and_says_so(tmp_path, caplog):
     cfg = replace(preset("smoke"), device="cpu", episodes=12, checkpoint_every=4, checkpoint_replay=False, final_eval_episodes=2)
     trainer = Trainer(cfg, tmp_path / "run", progress=False)

@@ -27,6 +27,7 @@ import csv
 import io
 import json
 import logging
+import logging.handlers
 import math
 import shutil
 import time
@@ -82,23 +83,33 @@ def is_off_policy(method: str) -> bool:
 
 
 class CsvLog:
-    """Append-only CSV with a fixed header, flushed after each row."""
+    """Append-only CSV with a fixed header: each row is appended to the file at ``path`` and
+    flushed.
+
+    The file is opened for each row rather than kept open, so that a file replaced under a
+    running trainer (``git stash`` / ``checkout`` of a trial's committed ``metrics.csv`` while its
+    grid runs, an editor's save) receives the rows that follow, instead of a deleted file that
+    only the trainer still holds. A row per collection round costs nothing measurable.
+    """
 
     def __init__(self, path: Path, fields: list[str]) -> None:
+        self.path = Path(path)
         self.fields = fields
-        new = not path.exists() or path.stat().st_size == 0
-        self.handle = open(path, "a", newline="")  # noqa: SIM115 - kept open for the run
-        self.writer = csv.DictWriter(self.handle, fieldnames=fields, extrasaction="ignore")
-        if new:
-            self.writer.writeheader()
-            self.handle.flush()
+        self._append(None)  # the header of a new or empty file
+
+    def _append(self, row: dict[str, Any] | None) -> None:
+        with open(self.path, "a", newline="") as handle:
+            writer = csv.DictWriter(handle, fieldnames=self.fields, extrasaction="ignore")
+            if handle.tell() == 0:  # (append mode: at the end) a new, empty or deleted file
+                writer.writeheader()
+            if row is not None:
+                writer.writerow({k: row.get(k, "") for k in self.fields})
 
     def write(self, row: dict[str, Any]) -> None:
-        self.writer.writerow({k: row.get(k, "") for k in self.fields})
-        self.handle.flush()
+        self._append(row)
 
     def close(self) -> None:
-        self.handle.close()
+        """Nothing stays open between rows (kept so that callers close what they opened)."""
 
 
 TRAIN_FIELDS = ["episode", "timeslot", "updates", "wall", *METRICS, "loss_critic", "loss_actor", "loss_alpha",
@@ -390,7 +401,8 @@ class Trainer:
                 f"not enough free space in {self.run_dir}: checkpoints need about {need / 2**20:.0f} MiB "
                 f"(twice that while one is written), {free / 2**20:.0f} MiB free; free space or set checkpoint_replay=false"
             )
-        handler = logging.FileHandler(self.run_dir / "train.log")
+        # reopened when the file at the path is replaced (its inode changes), as CsvLog does
+        handler = logging.handlers.WatchedFileHandler(self.run_dir / "train.log")
         handler.setFormatter(logging.Formatter("%(asctime)s %(levelname)s %(message)s"))
         log.addHandler(handler)
         log.setLevel(logging.INFO)
