@@ -191,13 +191,28 @@ def test_a_grid_run_in_pieces_keeps_the_tables_of_the_whole_grid(tmp_path, capsy
     out = capsys.readouterr().out
     assert "2 more trials, 0 of them not finished" in out and "the results of the 1 finished trials of 1; 0 not finished" in out
     assert len(read(tmp_path / "scalability.csv")) == 3
-    # another configuration into the same directory is not mixed into the tables: they cover it alone, and say so
-    assert main([*common, "--methods", "sac", "--seeds", "0", "--set", "lr=0.002"]) == 0
-    out = capsys.readouterr().out
-    assert "records a scalability of another configuration" in out and "more trials" not in out
-    assert [(r["method"], r["seed"]) for r in read(tmp_path / "scalability.csv")] == [("sac", "0")]
     record = json.loads((tmp_path / "scalability.json").read_text())
-    assert record["plan"]["overrides"] == {"lr": 0.002} and [r["ran"] for r in record["runs"]] == [1]
+    assert [r.get("no_train", False) for r in record["runs"]] == [False, False, True]
+    # another configuration into the same directory is refused: it would replace the grid's record and tables
+    before = {p.name: p.read_bytes() for p in tmp_path.iterdir() if p.is_file()}
+    assert main([*common, "--methods", "sac", "--seeds", "0", "--set", "lr=0.002"]) == 2
+    err = capsys.readouterr().err
+    assert "records a scalability of another configuration (preset 'smoke', --set {}" in err and "nothing was changed" in err
+    assert {p.name: p.read_bytes() for p in tmp_path.iterdir() if p.is_file()} == before
+    assert len(list((tmp_path / "trials").iterdir())) == 3
+
+
+def test_a_piece_reports_its_own_trials_whatever_the_record_asks_of_them(tmp_path, capsys):
+    common = ["experiment", "transfer", "--preset", "smoke", "--methods", "ehcama", "--seeds", "0", "--uavs", "4",
+              "--backend", "local", "--out", str(tmp_path)]  # fmt: skip
+    assert main([*common, "--large", "12"]) == 0
+    assert main([*common, "--large", "12,16", "--no-train"]) == 0  # the record now asks the N = 4 trial for N = 16
+    assert "1 not finished" in capsys.readouterr().out
+    assert main([*common, "--large", "12", "--no-train"]) == 0  # this piece asks only what the trial has
+    out = capsys.readouterr().out
+    assert "the results of the 1 finished trials of 1; 0 not finished" in out
+    record = json.loads((tmp_path / "transfer.json").read_text())
+    assert record["plan"]["large"] == [12, 16] and record["runs"][0]["started"] and not record["runs"][0].get("unfinished")
 
 
 def test_merged_plans_are_the_union_of_the_pieces_under_the_budget():
@@ -220,6 +235,11 @@ def test_merged_plans_are_the_union_of_the_pieces_under_the_budget():
     assert merge_plans(piece.to_dict(), other) is None  # other overrides: not pieces of one grid
     assert merge_plans(piece.to_dict(), make_plan("scalability", "quick", methods=("sac",), uavs=(20,), seeds=(0,))) is None
     assert merge_plans({"plan": "not one"}, grid) is None
+    # quick transfer trains its reference runs at the other N with the first seed given: pieces by seed still merge
+    one, zero = (make_plan("transfer", "quick", methods=("ehcama",), seeds=(s,)) for s in (1, 0))
+    both = merge_plans(one.to_dict(), zero)
+    assert both is not None and {t.key for t in both.trials} == {t.key for t in one.trials} | {t.key for t in zero.trials}
+    assert len(both.trials) == 2 * (1 + 4) and both.seeds == (1, 0)
 
 
 def test_result_files_hold_the_few_seed_statistics_of_every_episode(tmp_path):

@@ -34,7 +34,7 @@ from ehcama.experiments.runner import (
     trial_dir,
     write_record,
 )
-from ehcama.experiments.trial import backfill_policies, execute_trial, read_result
+from ehcama.experiments.trial import backfill_policies, execute_trial, is_finished, read_result
 
 
 def run_experiment(plan: ExperimentPlan, out: Path, train: bool = True, trained_only: bool = False, **options: Any) -> dict[str, Any]:
@@ -83,20 +83,21 @@ def run_experiment(plan: ExperimentPlan, out: Path, train: bool = True, trained_
             summary = run_locked(plan, Path(out), **opts, trained_only=trained_only, on_result=refresh)
             tables = summary.pop("tables")
         else:
-            tables, previous, notice = results_plan(Path(out), plan)
-            if notice:
-                echo(notice)
+            tables, previous = results_plan(Path(out), plan)
             summary = {"trials": len(plan.trials), "skipped": 0, "ran": 0, "errors": [], "wall_s": 0.0, "untrained": [],
                        "no_policy": []}  # fmt: skip
             write_record(Path(out), tables, previous, {"finished": time.strftime("%Y-%m-%dT%H:%M:%S"), "no_train": True,
                                                        "ran": 0})  # fmt: skip
         summary["policies"] = backfill_policies(tables, Path(out))
         results = write_results(tables, Path(out))
+        # this command's own trials, against what this plan asks of them (the merged plan may ask
+        # a trial for more evaluations, at team sizes only an earlier run named)
         mine = {spec.key for spec in plan.trials}
-        results["recorded"] = len(tables.trials) - len(mine & {spec.key for spec in tables.trials})
+        results["recorded"] = len({spec.key for spec in tables.trials} - mine)
         results["missing_recorded"] = [k for k in results["missing"] if k not in mine]
-        results["missing"] = [k for k in results["missing"] if k in mine]
-        results["partial"] = [k for k in results["partial"] if k in mine]
+        unfinished = [s for s in plan.trials if not is_finished(s, trial_dir(Path(out), s))]
+        results["missing"] = [s.key for s in unfinished]
+        results["partial"] = [s.key for s in unfinished if read_result(trial_dir(Path(out), s)) is not None]
         summary["results"] = results
         if not train:
             summary["skipped"] = len(plan.trials) - len(results["missing"])

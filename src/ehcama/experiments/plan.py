@@ -308,11 +308,12 @@ def merge_plans(recorded: dict[str, Any], plan: ExperimentPlan) -> ExperimentPla
     wrote it in the experiment's record) merged, so that a grid run in pieces (``--methods``,
     ``--uavs``, ``--seeds``) has result files of the whole grid after each piece.
 
-    Its trials are those of both plans (each once, evaluated at every team size either plan
-    asks of it), in the order of the grid over the union of their methods, team sizes and
-    seeds, which it also lists. None when the two are not pieces of one grid: another
-    experiment, preset or transfer source, other overrides (the recorded trials' keys are then
-    not among the grid's), or a record that is not a plan.
+    The recorded plan is rebuilt from its own methods, team sizes and seeds under ``plan``'s
+    preset and ``--set`` overrides; its trials must be the recorded ones (the same keys). The
+    merged plan holds the trials of both, each once, evaluated at every team size either asks
+    of it, ordered by method (the union of both plans' methods), seed and team size. None when
+    the two are not pieces of one grid: another experiment, preset or transfer source, other
+    overrides (the rebuilt keys are then not the recorded ones), or a record that is not a plan.
     """
     try:
         same = (recorded["experiment"], recorded["preset"], int(recorded["transfer_from"])) == (
@@ -324,17 +325,25 @@ def merge_plans(recorded: dict[str, Any], plan: ExperimentPlan) -> ExperimentPla
     if not same:
         return None
     try:
-        merged = make_plan(
-            plan.experiment, plan.preset, methods=_union(plan.methods, methods),
-            uavs=None if plan.experiment == "ablation" else _union(plan.uavs, uavs),
-            large=_union(plan.large, large) if plan.experiment == "transfer" else None, seeds=_union(plan.seeds, seeds),
+        old = make_plan(
+            plan.experiment, plan.preset, methods=methods, uavs=None if plan.experiment == "ablation" else uavs,
+            large=large if plan.experiment == "transfer" else None, seeds=seeds,
             transfer_from=None if plan.experiment == "scalability" else plan.transfer_from,
             overrides=plan.overrides or None, strict=False,
         )  # fmt: skip
     except ValueError:  # e.g. a method no longer registered
         return None
-    wanted = keys | {t.key for t in plan.trials}
-    if not wanted <= {t.key for t in merged.trials}:
+    trials = {t.key: t for t in old.trials if t.key in keys}
+    if set(trials) != keys:
         return None
-    return replace(merged, trials=tuple(t for t in merged.trials if t.key in wanted))
-
+    for t in plan.trials:
+        if t.key in trials:  # asked by both: every evaluation either asks (this plan's episodes where both ask one)
+            episodes = {**dict(zip(trials[t.key].evals, trials[t.key].eval_episodes, strict=True)),
+                        **dict(zip(t.evals, t.eval_episodes, strict=True))}  # fmt: skip
+            t = replace(t, evals=tuple(sorted(episodes)), eval_episodes=tuple(episodes[n] for n in sorted(episodes)))
+        trials[t.key] = t
+    methods = _union(plan.methods, methods)
+    order = {m: i for i, m in enumerate(methods)}
+    return ExperimentPlan(plan.experiment, plan.preset, methods, _union(plan.uavs, uavs), _union(plan.large, large),
+                          _union(plan.seeds, seeds), plan.transfer_from,
+                          tuple(sorted(trials.values(), key=lambda t: (order[t.method], t.seed, t.uavs))), dict(plan.overrides))  # fmt: skip

@@ -109,9 +109,9 @@ def _run_tune(pending: list[TrialSpec], out: Path, name: str, cpus: float, gpus:
             key = (trial.config or {}).get("trial")
             if key not in specs or "result_json" not in result:
                 return
-            try:
-                store_result(trial_dir(out, TrialSpec.from_dict(specs[key])), json.loads(result["result_json"]))
-            except ValueError:  # its directory still held by a lost worker: reported after the grid
+            try:  # never wait here (this is Tune's event loop) and never raise (it would end the grid)
+                store_result(trial_dir(out, TrialSpec.from_dict(specs[key])), json.loads(result["result_json"]), wait=0)
+            except Exception:  # noqa: BLE001 - stored (or reported) again by the loop after the grid
                 return
             if on_result is not None:
                 on_result()
@@ -242,9 +242,7 @@ def run_locked(plan: ExperimentPlan, out: Path, backend: str, cpus_per_trial: fl
     The experiment's record (``out/<experiment>.json``) gains this run; its plan becomes this
     plan merged with the one recorded there (:func:`results_plan`), returned as ``tables``: what
     the result files cover. ``on_result(tables)`` is called each time a trial has finished."""
-    tables, previous, notice = results_plan(out, plan)
-    if notice:
-        echo(notice)
+    tables, previous = results_plan(out, plan)
     pending = [s for s in plan.trials if not is_finished(s, trial_dir(out, s))]
     skipped = len(plan.trials) - len(pending)
     states = {s.key: training_state(out, s) for s in pending} if trained_only else {}
@@ -258,6 +256,11 @@ def run_locked(plan: ExperimentPlan, out: Path, backend: str, cpus_per_trial: fl
         echo(f"{spec.key}: finished, but its policy.pt is gone: restore it (scripts/restore_policies.py) "
              f"or delete {trial_dir(out, spec)} to train it again")
     each = (lambda: on_result(tables)) if on_result is not None else None
+    started = time.strftime("%Y-%m-%dT%H:%M:%S")
+    run = {"started": started, "backend": backend, "cpus_per_trial": cpus_per_trial, "gpus_per_trial": gpus_per_trial}
+    # recorded before any trial runs, so that a run killed part-way has its plan in the record (and
+    # the tables it rewrote after each trial have theirs); the entry is completed when it ends
+    write_record(out, tables, previous, {**run, "unfinished": True})
     start = time.perf_counter()
     errors: list[str] = []
     if pending:
@@ -267,9 +270,8 @@ def run_locked(plan: ExperimentPlan, out: Path, backend: str, cpus_per_trial: fl
             name = f"{plan.experiment}-{time.strftime('%Y%m%d-%H%M%S')}"
             errors = _run_tune(pending, out, name, cpus_per_trial, gpus_per_trial, address, max_concurrent, verbose, each)
     wall = time.perf_counter() - start
-    write_record(out, tables, previous, {"finished": time.strftime("%Y-%m-%dT%H:%M:%S"), "backend": backend, "ran": len(pending),
+    write_record(out, tables, previous, {**run, "finished": time.strftime("%Y-%m-%dT%H:%M:%S"), "ran": len(pending),
                                          "skipped": skipped, "errors": errors, "wall_s": round(wall, 1),
-                                         "cpus_per_trial": cpus_per_trial, "gpus_per_trial": gpus_per_trial,
                                          **({"untrained_left": len(untrained)} if trained_only else {})})  # fmt: skip
     return {"trials": len(plan.trials), "skipped": skipped, "ran": len(pending), "errors": errors, "wall_s": wall,
             "untrained": [s.key for s in untrained], "no_policy": [s.key for s in no_policy], "tables": tables}  # fmt: skip
@@ -285,25 +287,31 @@ def read_record(out: Path, experiment: str) -> dict[str, Any] | None:
     return record if isinstance(record, dict) else None
 
 
-def results_plan(out: Path, plan: ExperimentPlan) -> tuple[ExperimentPlan, dict[str, Any] | None, str | None]:
+def results_plan(out: Path, plan: ExperimentPlan) -> tuple[ExperimentPlan, dict[str, Any] | None]:
     """What the result files of ``plan``'s experiment in ``out`` cover: ``(plan merged with the
-    plan recorded there, the record whose runs go on, a one-line notice or None)``.
+    plan recorded there, the record whose runs go on)``.
 
     Every run of an experiment into a directory adds its plan to the recorded one
     (:func:`~ehcama.experiments.plan.merge_plans`), so a piece of a grid rewrites the tables of
-    the whole grid, never of the piece alone. A record of another configuration (another
-    preset, ``--set`` or ``--transfer-from``) is not merged: the tables then cover ``plan``
-    alone, the record starts again, and the notice says so.
+    the whole grid, never of the piece alone.
+
+    Raises:
+        ValueError: the record is of another configuration (another preset, ``--set`` or
+            ``--transfer-from``): one line, before anything is written. Mixed into one
+            directory, the second configuration would replace the record and its tables,
+            and the first one's next piece would find a record not its own.
     """
     record = read_record(out, plan.experiment)
     recorded = record.get("plan") if record is not None else None
     if not isinstance(recorded, dict):
-        return plan, None, None
+        return plan, None
     merged = merge_plans(recorded, plan)
     if merged is None:
-        return plan, None, (f"{out / (plan.experiment + '.json')} records a {plan.experiment} of another configuration (preset, "
-                            "--set or --transfer-from): the result files now cover this command's trials only")  # fmt: skip
-    return merged, record, None
+        raise ValueError(f"{Path(out) / (plan.experiment + '.json')} records a {plan.experiment} of another configuration "
+                         f"(preset {recorded.get('preset')!r}, --set {recorded.get('overrides', '?')}, --transfer-from "
+                         f"{recorded.get('transfer_from')}); nothing was changed: give another --out, or delete that "
+                         "file to start its record and tables again from this run's trials")  # fmt: skip
+    return merged, record
 
 
 def write_record(out: Path, tables: ExperimentPlan, previous: dict[str, Any] | None, run: dict[str, Any]) -> None:
