@@ -132,3 +132,33 @@ def test_commit_trials_commits_finished_trials_and_leaves_held_and_running_ones(
     log = subprocess.run(["git", "log", "--format=%s"], cwd=repo, capture_output=True, text=True, check=True, timeout=60)
     assert log.stdout.split("\n")[:3] == ["x grid: result files rewritten", "x grid: finished trials b-n20-s0",
                                            "x grid: finished trials a-n20-s0"]  # fmt: skip
+
+
+def test_actor_drift_says_how_far_an_actor_moved_between_checkpoints(tmp_path, interrupt_after_checkpoint):
+    from dataclasses import replace
+
+    from ehcama.config import preset
+    from ehcama.train import Trainer
+
+    def drift(*args: str) -> subprocess.CompletedProcess[str]:
+        return subprocess.run([sys.executable, str(ROOT / "scripts" / "actor_drift.py"), *args],
+                              capture_output=True, text=True, timeout=300)  # fmt: skip
+
+    cfg = replace(preset("smoke"), device="cpu", episodes=12, checkpoint_every=4, eval_every=0, final_eval_episodes=2)
+    run = tmp_path / "run"
+    interrupt_after_checkpoint(cfg, run, 2)  # stopped right after its checkpoint at 8 episodes
+    snapshot = tmp_path / "actor-8.pt"
+    done = drift(str(run), "--save", str(snapshot))
+    assert done.returncode == 0 and "the actor at 8 episodes saved" in done.stdout, done.stderr
+    same = drift(str(run), str(snapshot))
+    assert same.returncode == 0 and "8 -> 8 episodes" in same.stdout and "largest change of a parameter 0," in same.stdout
+    n = int(same.stdout.split(" tensors unchanged")[0].split(", ")[-1].split(" of ")[1])
+    assert f"{n} of {n} tensors unchanged" in same.stdout
+    Trainer(cfg, run, progress=False).train(resume=True)  # to 12 episodes: the actor moves
+    moved = drift(str(run), str(snapshot))
+    assert moved.returncode == 0 and "8 -> 12 episodes" in moved.stdout and f"0 of {n} tensors unchanged" in moved.stdout
+    for where, args, message in ((run, [str(snapshot), "--save", str(snapshot)], "give a SNAPSHOT to compare with, or --save"),
+                                 (tmp_path / "trials", [str(snapshot)], "has no checkpoints/last.pt"),
+                                 (run, [str(run / "config.json")], "is not a snapshot of this script")):  # fmt: skip
+        bad = drift(str(where), *args)
+        assert bad.returncode == 2 and message in bad.stderr and "Traceback" not in bad.stderr
