@@ -8,6 +8,7 @@ import shutil
 
 import numpy as np
 import pytest
+import torch
 
 from ehcama.cli import main
 from ehcama.experiments import execute_trial, make_plan, run_experiment
@@ -213,6 +214,8 @@ def test_a_piece_reports_its_own_trials_whatever_the_record_asks_of_them(tmp_pat
     assert "the results of the 1 finished trials of 1; 0 not finished" in out
     record = json.loads((tmp_path / "transfer.json").read_text())
     assert record["plan"]["large"] == [12, 16] and record["runs"][0]["started"] and not record["runs"][0].get("unfinished")
+    # each piece names the driver's machine (trials elsewhere on a cluster name theirs in their run directory)
+    assert {run["machine"]["cpu_capability"] for run in record["runs"]} == {torch.backends.cpu.get_cpu_capability()}
 
 
 def test_merged_plans_are_the_union_of_the_pieces_under_the_budget():

@@ -22,6 +22,7 @@ from ehcama.cli import main
 from ehcama.config import preset
 from ehcama.errors import NonFiniteError
 from ehcama.io import CHECKPOINT_FORMAT, load_checkpoint
+from ehcama.machine import cpu_model
 from ehcama.train import Trainer
 
 SMOKE_ARGS = ["--preset", "smoke", "--episodes", "24", "--device", "cpu", "--no-progress",
@@ -77,6 +78,19 @@ def test_sigkill_then_resume_ends_like_an_uninterrupted_run(tmp_path, capsys, re
     assert rows(run / "eval.csv") == rows(reference_run / "eval.csv")
     # a finished run resumes to its result without training again
     assert run_cli(capsys, "train", "--resume", str(run))[0] == 0
+    # the start and the resume each name the machine they ran on (the same seed gives the same
+    # numbers only on the same kind of processor)
+    where = f"on {cpu_model()} ({torch.backends.cpu.get_cpu_capability()}), 1 thread"  # threads=0: one
+    log = (run / "train.log").read_text().splitlines()
+    assert [line for line in log if " INFO training " in line][0].endswith(where)
+    assert [line for line in log if " INFO resumed " in line][0].endswith(where)
+
+
+def test_a_run_records_the_machine_it_started_on(reference_run):
+    machine = json.loads((reference_run / "config.json").read_text())["machine"]
+    assert machine["cpu_capability"] == torch.backends.cpu.get_cpu_capability()
+    assert machine["cpu"] == cpu_model() and machine["cpu"] and machine["logical_cpus"] == os.cpu_count()
+    assert machine["threads"] == 1 and "gpu" not in machine  # a CPU run with the default threads=0: one
 
 
 def test_resume_in_process_from_every_checkpoint_is_exact(tmp_path, interrupt_after_checkpoint):

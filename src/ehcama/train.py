@@ -49,6 +49,7 @@ from ehcama.errors import NonFiniteError
 from ehcama.evaluation import METRICS, run_episodes
 from ehcama.io import atomic_write_json, atomic_write_text, load_checkpoint, save_checkpoint
 from ehcama.locks import DirectoryLock
+from ehcama.machine import describe_machine, machine_line
 from ehcama.nn.per_agent import PerAgentParams, clip_grad_norm_per_agent_
 from ehcama.rollout import Rollout, RolloutBatch
 from ehcama.stats import summarize
@@ -117,11 +118,14 @@ TRAIN_FIELDS = ["episode", "timeslot", "updates", "wall", *METRICS, "loss_critic
 EVAL_FIELDS = ["episode", "timeslot", "mode", *METRICS]
 
 
-def describe_run(cfg: TrainConfig) -> dict[str, Any]:
-    """What ``config.json`` holds."""
+def describe_run(cfg: TrainConfig, device: str | torch.device = "cpu") -> dict[str, Any]:
+    """What ``config.json`` holds: versions, the method's parts, the resolved config and the
+    machine the run started on (:func:`ehcama.machine.describe_machine`; a resume elsewhere is
+    in ``train.log``)."""
     return {
         "version": __version__,
         "torch": torch.__version__,
+        "machine": describe_machine(device),
         "method": asdict(get_method(cfg.method)),
         "config": cfg.to_dict(),
     }
@@ -388,7 +392,7 @@ class Trainer:
         try:
             (self.run_dir / "checkpoints").mkdir(parents=True, exist_ok=True)
             if not resume:
-                atomic_write_json(config_path, describe_run(self.cfg))
+                atomic_write_json(config_path, describe_run(self.cfg, self.device))
             probe = self.run_dir / "checkpoints" / ".write-probe"
             probe.write_bytes(b"ok")
             probe.unlink()
@@ -456,12 +460,14 @@ class Trainer:
         if resumed:
             self.load_state_dict(load_checkpoint(self.checkpoint_path, map_location=self.device))
             self._truncate_logs()
-            log.info("resumed %s at %d episodes from %s", cfg.method, self.episodes, self._in_run(self.checkpoint_path))
+            log.info("resumed %s at %d episodes from %s, device %s, on %s", cfg.method, self.episodes,
+                     self._in_run(self.checkpoint_path), self.device, machine_line(describe_machine(self.device)))
         else:
             for name in ("metrics.csv", "eval.csv"):  # a resume before the first checkpoint starts over
                 (self.run_dir / name).unlink(missing_ok=True)
             self.start_collection()
-            log.info("training %s on %d UAVs, preset %s, seed %d, device %s", cfg.method, cfg.env.num_uavs, cfg.preset, cfg.seed, self.device)
+            log.info("training %s on %d UAVs, preset %s, seed %d, device %s, on %s", cfg.method, cfg.env.num_uavs,
+                     cfg.preset, cfg.seed, self.device, machine_line(describe_machine(self.device)))
         train_csv = CsvLog(self.run_dir / "metrics.csv", TRAIN_FIELDS)
         eval_csv = CsvLog(self.run_dir / "eval.csv", EVAL_FIELDS)
         writer = SummaryWriter(str(self.run_dir / "tb"), purge_step=self.episodes + 1 if resumed else None)

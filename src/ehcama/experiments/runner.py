@@ -27,6 +27,7 @@ from ehcama import __version__
 from ehcama.experiments.plan import ExperimentPlan, TrialSpec, merge_plans
 from ehcama.experiments.trial import execute_trial, is_finished, store_result
 from ehcama.locks import DirectoryLock
+from ehcama.machine import describe_machine
 
 TRIAL_RETRIES = 2
 """Ray Tune retries of a trial whose worker or node died (each resumes from the trial's last
@@ -316,11 +317,13 @@ def results_plan(out: Path, plan: ExperimentPlan) -> tuple[ExperimentPlan, dict[
 
 def write_record(out: Path, tables: ExperimentPlan, previous: dict[str, Any] | None, run: dict[str, Any]) -> None:
     """Write the experiment's record: the plan its result files cover, versions, and the runs
-    of ``previous`` (the record that plan was merged from) with ``run`` appended."""
+    of ``previous`` (the record that plan was merged from) with ``run`` appended, which names
+    this driver's machine (on a Ray cluster the trials may run on others: each trial's
+    ``config.json`` and ``train.log`` name its own)."""
     import torch
 
     from ehcama.experiments.results import write_result_file
 
     runs = list(previous.get("runs", [])) if previous is not None and isinstance(previous.get("runs"), list) else []
-    record = {"plan": tables.to_dict(), "version": __version__, "torch": torch.__version__, "runs": [*runs, run]}
+    record = {"plan": tables.to_dict(), "version": __version__, "torch": torch.__version__, "runs": [*runs, {"machine": describe_machine(), **run}]}
     write_result_file(Path(out) / f"{tables.experiment}.json", json.dumps(record, indent=2, sort_keys=True) + "\n")

@@ -1,0 +1,58 @@
+"""What a run ran on: the processor, torch's CPU kernels, the thread count, the GPU.
+
+Recorded in every run directory (``config.json``, and one line of ``train.log`` at every start
+and resume) and in each piece of an experiment's record, because the same seed gives the same
+numbers only on the same kind of processor: torch picks its CPU kernels by the instruction
+set it finds (``torch.backends.cpu.get_cpu_capability()``: AVX2 on one machine, AVX-512 on
+another), and kernels of different widths sum in different orders, so a run restarted on
+another processor can differ from the first in the last digits (seen in this project: the
+converged grid's N = 50 HAMA seed 2, restarted on an AVX2 processor, matched its first row from
+an earlier machine to the 7th digit of one metric and all digits of the others). Nothing here
+identifies the machine itself (no host name, no path).
+"""
+
+from __future__ import annotations
+
+import os
+import platform
+from typing import Any
+
+import torch
+
+
+def cpu_model() -> str:
+    """The processor's marketing name (``model name`` of ``/proc/cpuinfo`` on Linux), else
+    what :func:`platform.processor` says, else ``"unknown"``."""
+    try:
+        with open("/proc/cpuinfo", encoding="utf-8", errors="replace") as handle:
+            for line in handle:
+                key, _, value = line.partition(":")
+                if key.strip() == "model name" and value.strip():
+                    return value.strip()
+    except OSError:
+        pass
+    return platform.processor() or platform.machine() or "unknown"
+
+
+def describe_machine(device: str | torch.device = "cpu") -> dict[str, Any]:
+    """The processor, torch's CPU kernel set, logical CPUs, torch's intra-op threads now, and
+    (on CUDA) the GPU's name."""
+    info: dict[str, Any] = {
+        "cpu": cpu_model(),
+        "cpu_capability": torch.backends.cpu.get_cpu_capability(),
+        "logical_cpus": os.cpu_count(),
+        "threads": torch.get_num_threads(),
+        "os": platform.system(),
+        "python": platform.python_version(),
+    }
+    device = torch.device(device)
+    if device.type == "cuda" and torch.cuda.is_available():
+        info["gpu"] = torch.cuda.get_device_name(device)
+    return info
+
+
+def machine_line(info: dict[str, Any]) -> str:
+    """``describe_machine`` in a few words for a log line: ``AMD EPYC (AVX2), 1 thread``."""
+    threads = info.get("threads")
+    text = f"{info.get('cpu', 'unknown')} ({info.get('cpu_capability', '?')}), {threads} thread{'s' if threads != 1 else ''}"
+    return f"{text}, {info['gpu']}" if info.get("gpu") else text
