@@ -1,7 +1,8 @@
 """Training throughput: the cost of one update on a replay like the one training sees, against a
 2048^3 float32 matmul timed in the same process, before and after a code change.
 
-For each method and width d (the paper's 256 and the quick preset's 64) at N = 20 UAVs, a fresh
+For each method and width d (the paper's 256 and the quick preset's 64) at N = 20 UAVs (``--uavs``:
+the team size; the PoIs stay at the environment's 120), a fresh
 trainer (quick preset, 16 collection environments, minibatch 128 timeslots) fills its replay
 with whole episodes (100 timeslots of each of the 16 environments: 1,600 timeslots) of one of
 these policies, then one update (minibatch sampled from the replay: target, critic and actor
@@ -31,7 +32,10 @@ Before and after: with ``--baseline REV`` (default: the revision before the upda
 cheaper) each measurement runs twice, in two subprocesses started one after the other, one
 importing the package's ``src`` of ``REV`` (extracted with ``git archive`` into a temporary
 directory) and one the ``src`` next to this script; each process times its own matmul
-reference. ``--baseline none`` measures the current code only, in this process.
+reference. ``--baseline none`` measures the current code only, in this process. Each process
+imports the package before torch, as ``ehcama train`` does, so each gets the huge-page setting of
+its revision (``ehcama/__init__.py``; ``THP_MEM_ALLOC_ENABLE=0`` in the environment turns it off
+for both, to time the code alone).
 
     python benchmarks/train_throughput.py [--methods ehcama,sac] [--hidden 64,256]
         [--fills untrained,random,heuristic] [--baseline REV|none] [--threads 1] [--device cpu]
@@ -52,6 +56,9 @@ from dataclasses import replace
 from pathlib import Path
 from typing import Any
 
+import ehcama  # (before torch, as in training: it puts large tensors on huge pages)
+
+# isort: split
 import torch
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -119,12 +126,14 @@ def matmul_floor(update: Any, device: torch.device, repeats: int = 3) -> float:
     return micros * 1e-6 / repeats
 
 
-def measure(method: str, hidden: int, fill: str, device: torch.device, repeats: int, flops: bool) -> dict[str, float]:
+def measure(method: str, hidden: int, fill: str, device: torch.device, repeats: int, flops: bool,
+            uavs: int = 20) -> dict[str, float]:  # fmt: skip
     """Fill a fresh trainer's replay (or rollout) with whole episodes of ``fill`` and time its update."""
     from ehcama.config import preset
     from ehcama.train import Trainer
 
-    cfg = replace(preset("quick", method=method), hidden=hidden, device=str(device), buffer_capacity=2 * 16 * EPISODE,
+    base = preset("quick", method=method)
+    cfg = replace(base, hidden=hidden, device=str(device), buffer_capacity=2 * 16 * EPISODE, env=replace(base.env, num_uavs=uavs),
                   threads=torch.get_num_threads())  # the --threads asked for (a config's 0 now means one)
     a = torch.randn(2048, 2048, device=device)
     b = torch.randn(2048, 2048, device=device)
@@ -202,8 +211,11 @@ def _extract(rev: str, into: Path) -> Path:
 def _worker(src: Path, args: argparse.Namespace, method: str, hidden: int, fill: str) -> dict[str, float]:
     """Run one measurement in a subprocess that imports the package from ``src``."""
     env = {**os.environ, "PYTHONPATH": str(src)}
+    if ehcama.huge_pages_set_here:  # not the user's choice: each revision makes its own
+        env.pop("THP_MEM_ALLOC_ENABLE")
     cmd = [sys.executable, __file__, "--worker", "--methods", method, "--hidden", str(hidden), "--fills", fill,
-           "--device", args.device, "--repeats", str(args.repeats), "--threads", str(args.threads)]  # fmt: skip
+           "--device", args.device, "--repeats", str(args.repeats), "--threads", str(args.threads),
+           "--uavs", str(args.uavs)]  # fmt: skip
     if args.no_flops:
         cmd.append("--no-flops")
     out = subprocess.run(cmd, env=env, check=True, capture_output=True, text=True).stdout
@@ -219,6 +231,7 @@ def main() -> None:
     parser.add_argument("--device", default="cpu")
     parser.add_argument("--repeats", type=int, default=7)
     parser.add_argument("--threads", type=int, default=0, help="torch threads (0: torch's default)")
+    parser.add_argument("--uavs", type=int, default=20, help="team size N (20: the paper's training size)")
     parser.add_argument("--no-flops", action="store_true", help="skip the FLOP count")
     parser.add_argument("--worker", action="store_true", help=argparse.SUPPRESS)
     args = parser.parse_args()
@@ -232,9 +245,9 @@ def main() -> None:
     widths = [int(h) for h in args.hidden.split(",")]
     fills = args.fills.split(",")
     if args.worker:
-        print(json.dumps(measure(methods[0], widths[0], fills[0], device, args.repeats, not args.no_flops)))
+        print(json.dumps(measure(methods[0], widths[0], fills[0], device, args.repeats, not args.no_flops, args.uavs)))
         return
-    print(f"device {device}, torch {torch.__version__}, threads {torch.get_num_threads()}, "
+    print(f"N = {args.uavs}, device {device}, torch {torch.__version__}, threads {torch.get_num_threads()}, "
           f"baseline {args.baseline}; medians of {args.repeats} repeats; edges: UAVs / PoIs observed per UAV and timeslot")  # fmt: skip
     print(f"{'method':<10} {'d':>4} {'fill':<10} {'edges':>11} {'code':<9} {'collect ms':>10} {'update ms':>10} "
           f"{'matmul ms':>10} {'upd/matmul':>10} {'mm/matmul':>9} {'slots/s':>8} {'GFLOP/upd':>10}")  # fmt: skip
@@ -246,7 +259,7 @@ def main() -> None:
             for hidden in widths:
                 for fill in fills:
                     for name, src in versions:
-                        r = measure(method, hidden, fill, device, args.repeats, not args.no_flops) if src is None \
+                        r = measure(method, hidden, fill, device, args.repeats, not args.no_flops, args.uavs) if src is None \
                             else _worker(src, args, method, hidden, fill)  # fmt: skip
                         edges = "-" if r["edges_uav"] != r["edges_uav"] else f"{r['edges_uav']:.1f} / {r['edges_poi']:.1f}"
                         print(f"{method:<10} {hidden:>4} {fill:<10} {edges:>11} {name:<9} {r['collect_ms']:>10.1f} "

@@ -548,6 +548,24 @@ def test_the_same_seed_gives_the_same_run_in_another_process(tmp_path, capsys, m
     assert proc.returncode == 0, proc.stderr[-500:]
     assert results(there) == results(here)
     assert rows(there / "metrics.csv") == rows(here / "metrics.csv")
+    if "THP_MEM_ALLOC_ENABLE" not in os.environ:  # this process imported torch first, the other ehcama:
+        # the same run with torch's tensors on huge pages there and not here
+        machine = [json.loads((run / "config.json").read_text())["machine"]["thp_mem_alloc"] for run in (here, there)]
+        assert machine == [None, "1"]
+
+
+@pytest.mark.parametrize(
+    ("env", "code", "expected"),
+    [({}, "import ehcama", "1 True"), ({"THP_MEM_ALLOC_ENABLE": "0"}, "import ehcama", "0 False"),
+     ({}, "import torch, ehcama", "None False")],
+)  # fmt: skip
+def test_huge_pages_are_on_unless_the_user_or_torch_came_first(env, code, expected):
+    """torch reads THP_MEM_ALLOC_ENABLE once, when it is imported: ehcama sets it when torch is
+    not imported yet and the user has not chosen (ehcama/__init__.py)."""
+    clean = {k: v for k, v in os.environ.items() if k != "THP_MEM_ALLOC_ENABLE"}
+    probe = f"{code}; import os; print(os.environ.get('THP_MEM_ALLOC_ENABLE'), ehcama.huge_pages_set_here)"
+    proc = subprocess.run([sys.executable, "-c", probe], env={**clean, **env}, capture_output=True, text=True, timeout=120)
+    assert proc.returncode == 0 and proc.stdout.split() == expected.split(), proc.stderr[-500:]
 
 
 def test_a_run_uses_one_thread_unless_told_and_a_trial_keeps_its_cpus(tmp_path, monkeypatch):

@@ -1,6 +1,21 @@
 """EHCAMA: entropy-enhanced hierarchical graph multi-agent coordination for continuous actions."""
 
+import os as _os
+import sys as _sys
 from importlib.metadata import PackageNotFoundError, version
+
+# Tensors of 2 MiB and more on transparent huge pages. The graph methods' updates allocate and
+# free large temporaries (one row per observed edge) many times per update; with 4 KiB pages
+# each first touch of them is a page fault, which cost an N = 50 DHCAMA update on a piled-up
+# swarm about a third of its time (README, "Training throughput"). torch reads this variable
+# once, when it is first imported, so it is set here only if torch is not imported yet, and
+# never over a value the user chose (THP_MEM_ALLOC_ENABLE=0 turns it off). It changes where
+# tensors live, not what is computed: runs are bit-identical either way. It needs Linux with
+# transparent huge pages in "madvise" or "always" mode (elsewhere nothing changes).
+huge_pages_set_here = "torch" not in _sys.modules and "THP_MEM_ALLOC_ENABLE" not in _os.environ
+"""Whether importing ehcama turned huge pages on (a child process inherits the variable)."""
+if huge_pages_set_here:
+    _os.environ["THP_MEM_ALLOC_ENABLE"] = "1"
 
 try:
     __version__ = version("ehcama")

@@ -8,7 +8,8 @@ another), and kernels of different widths sum in different orders, so a run rest
 another processor can differ from the first in the last digits (seen in this project: the
 converged grid's N = 50 HAMA seed 2, restarted on an AVX2 processor, matched its first row from
 an earlier machine to the 7th digit of one metric and all digits of the others). Nothing here
-identifies the machine itself (no host name, no path).
+identifies the machine itself (no host name, no path). The huge-page settings change the speed,
+never the numbers.
 """
 
 from __future__ import annotations
@@ -34,14 +35,29 @@ def cpu_model() -> str:
     return platform.processor() or platform.machine() or "unknown"
 
 
+def huge_pages() -> str | None:
+    """The kernel's transparent huge page mode (``always``, ``madvise`` or ``never``; None where
+    there is none to read): with ``THP_MEM_ALLOC_ENABLE=1`` (see ``ehcama/__init__.py``) torch
+    puts large tensors on huge pages unless it is ``never``."""
+    try:
+        with open("/sys/kernel/mm/transparent_hugepage/enabled", encoding="ascii") as handle:
+            text = handle.read()
+    except OSError:
+        return None
+    chosen = [word.strip("[]") for word in text.split() if word.startswith("[")]
+    return chosen[0] if chosen else None
+
+
 def describe_machine(device: str | torch.device = "cpu") -> dict[str, Any]:
-    """The processor, torch's CPU kernel set, logical CPUs, torch's intra-op threads now, and
-    (on CUDA) the GPU's name."""
+    """The processor, torch's CPU kernel set, logical CPUs, torch's intra-op threads now, the
+    huge-page setting of torch's allocator and the kernel's, and (on CUDA) the GPU's name."""
     info: dict[str, Any] = {
         "cpu": cpu_model(),
         "cpu_capability": torch.backends.cpu.get_cpu_capability(),
         "logical_cpus": os.cpu_count(),
         "threads": torch.get_num_threads(),
+        "thp_mem_alloc": os.environ.get("THP_MEM_ALLOC_ENABLE"),
+        "huge_pages": huge_pages(),
         "os": platform.system(),
         "python": platform.python_version(),
     }

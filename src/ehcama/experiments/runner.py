@@ -86,11 +86,14 @@ def _connect(ray: Any, address: str | None, verbose: int) -> None:
     """Join the cluster at ``address``, else start a local Ray."""
     if ray.is_initialized():
         return
+    # the trials' processes get this driver's huge-page choice (ehcama/__init__.py) before they
+    # import torch, on a cluster's other machines too
+    huge = {"env_vars": {"THP_MEM_ALLOC_ENABLE": os.environ["THP_MEM_ALLOC_ENABLE"]}} if "THP_MEM_ALLOC_ENABLE" in os.environ else None
     try:
         if address:
-            ray.init(address=address, log_to_driver=verbose > 1)
+            ray.init(address=address, log_to_driver=verbose > 1, runtime_env=huge)
         else:
-            ray.init(include_dashboard=False, log_to_driver=verbose > 1)
+            ray.init(include_dashboard=False, log_to_driver=verbose > 1, runtime_env=huge)
     except (ConnectionError, RuntimeError, ValueError) as exc:
         where = f"the Ray cluster at {address}" if address else "a local Ray"
         raise ValueError(f"cannot start {where}: {str(exc).strip().splitlines()[0] if str(exc).strip() else type(exc).__name__}") from None
