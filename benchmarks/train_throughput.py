@@ -211,8 +211,9 @@ def _extract(rev: str, into: Path) -> Path:
 def _worker(src: Path, args: argparse.Namespace, method: str, hidden: int, fill: str) -> dict[str, float]:
     """Run one measurement in a subprocess that imports the package from ``src``."""
     env = {**os.environ, "PYTHONPATH": str(src)}
-    if ehcama.huge_pages_set_here:  # not the user's choice: each revision makes its own
+    if ehcama.huge_pages_by_default:  # not the user's choice: each revision makes its own
         env.pop("THP_MEM_ALLOC_ENABLE")
+        env.pop("EHCAMA_THP_DEFAULT")
     cmd = [sys.executable, __file__, "--worker", "--methods", method, "--hidden", str(hidden), "--fills", fill,
            "--device", args.device, "--repeats", str(args.repeats), "--threads", str(args.threads),
            "--uavs", str(args.uavs)]  # fmt: skip

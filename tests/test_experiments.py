@@ -490,3 +490,40 @@ def test_a_failed_trial_is_reported_and_the_others_land(tmp_path, capsys, monkey
     monkeypatch.setattr(runner, "execute_trial", real)
     assert main(args) == 0  # the retry runs only the failed trial
     assert "2 trials, 1 already finished, 1 to run" in capsys.readouterr().out
+
+
+@pytest.mark.parametrize(
+    ("env", "job", "expected"),
+    [({"THP_MEM_ALLOC_ENABLE": "1", "EHCAMA_THP_DEFAULT": "1"}, None, None),  # ehcama's default: each trial sets it
+     ({"THP_MEM_ALLOC_ENABLE": "0"}, None, {"env_vars": {"THP_MEM_ALLOC_ENABLE": "0"}}),  # the user's choice travels
+     ({"THP_MEM_ALLOC_ENABLE": "0"}, {"runtime_env": {"env_vars": {"THP_MEM_ALLOC_ENABLE": "0"}}}, None),  # the job has it
+     ({}, None, None)],
+)  # fmt: skip
+def test_ray_gets_the_users_huge_page_choice_and_nothing_it_would_refuse(monkeypatch, env, job, expected):
+    """``ray.init``'s runtime_env carries THP_MEM_ALLOC_ENABLE only when the user chose it and the
+    job's own runtime_env (``ray job submit --runtime-env-json``) does not set it already: Ray
+    refuses to merge one key twice, and a cluster node's own value must not be overridden by
+    ehcama's default."""
+    import ehcama
+    from ehcama.experiments import runner
+
+    for key in ("THP_MEM_ALLOC_ENABLE", "EHCAMA_THP_DEFAULT", "RAY_JOB_CONFIG_JSON_ENV_VAR"):
+        monkeypatch.delenv(key, raising=False)
+    for key, value in env.items():
+        monkeypatch.setenv(key, value)
+    if job is not None:
+        monkeypatch.setenv("RAY_JOB_CONFIG_JSON_ENV_VAR", json.dumps(job))
+    monkeypatch.setattr(ehcama, "huge_pages_by_default", env.get("EHCAMA_THP_DEFAULT") == "1")
+    calls = []
+
+    class FakeRay:
+        def is_initialized(self) -> bool:
+            return False
+
+        def init(self, **kwargs) -> None:
+            calls.append(kwargs)
+
+    for address in (None, "ray://head:10001"):
+        runner._connect(FakeRay(), address, 0)
+    assert [call["runtime_env"] for call in calls] == [expected, expected]
+    assert "address" not in calls[0] and calls[1]["address"] == "ray://head:10001"

@@ -50,7 +50,9 @@ def test_smoke_run_of_each_peer_trains_saves_and_evaluates(peer: str, tmp_path) 
     run_dir = tmp_path / "run"
     result = train_peer(peer, config, run_dir)
     assert result["train_env_steps"] == env_steps(cfg) == 12 * 25 and result["train_episodes"] == 12
-    assert (run_dir / "policy.pt").is_file() and json.loads((run_dir / "peer.json").read_text())["peer"] == peer
+    record = json.loads((run_dir / "peer.json").read_text())
+    assert (run_dir / "policy.pt").is_file() and record["peer"] == peer
+    assert record["machine"]["cpu_capability"] == torch.backends.cpu.get_cpu_capability()  # where it ran
     assert train_peer(peer, config, run_dir) == result  # a finished run is reused
     scenario, controller, name = load_peer_controller(run_dir)
     assert name == peer and scenario.env == cfg.env

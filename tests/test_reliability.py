@@ -91,6 +91,7 @@ def test_a_run_records_the_machine_it_started_on(reference_run):
     assert machine["cpu_capability"] == torch.backends.cpu.get_cpu_capability()
     assert machine["cpu"] == cpu_model() and machine["cpu"] and machine["logical_cpus"] == os.cpu_count()
     assert machine["threads"] == 1 and "gpu" not in machine  # a CPU run with the default threads=0: one
+    assert 1 <= machine["usable_cpus"] <= machine["logical_cpus"]
 
 
 def test_resume_in_process_from_every_checkpoint_is_exact(tmp_path, interrupt_after_checkpoint):
@@ -557,13 +558,14 @@ def test_the_same_seed_gives_the_same_run_in_another_process(tmp_path, capsys, m
 @pytest.mark.parametrize(
     ("env", "code", "expected"),
     [({}, "import ehcama", "1 True"), ({"THP_MEM_ALLOC_ENABLE": "0"}, "import ehcama", "0 False"),
-     ({}, "import torch, ehcama", "None False")],
+     ({"THP_MEM_ALLOC_ENABLE": "1"}, "import ehcama", "1 False"), ({}, "import torch, ehcama", "None False"),
+     ({"THP_MEM_ALLOC_ENABLE": "1", "EHCAMA_THP_DEFAULT": "1"}, "import ehcama", "1 True")],  # from an ehcama parent
 )  # fmt: skip
 def test_huge_pages_are_on_unless_the_user_or_torch_came_first(env, code, expected):
     """torch reads THP_MEM_ALLOC_ENABLE once, when it is imported: ehcama sets it when torch is
-    not imported yet and the user has not chosen (ehcama/__init__.py)."""
-    clean = {k: v for k, v in os.environ.items() if k != "THP_MEM_ALLOC_ENABLE"}
-    probe = f"{code}; import os; print(os.environ.get('THP_MEM_ALLOC_ENABLE'), ehcama.huge_pages_set_here)"
+    not imported yet and the user has not chosen (ehcama/__init__.py), and marks it as its default."""
+    clean = {k: v for k, v in os.environ.items() if k not in ("THP_MEM_ALLOC_ENABLE", "EHCAMA_THP_DEFAULT")}
+    probe = f"{code}; import os; print(os.environ.get('THP_MEM_ALLOC_ENABLE'), ehcama.huge_pages_by_default)"
     proc = subprocess.run([sys.executable, "-c", probe], env={**clean, **env}, capture_output=True, text=True, timeout=120)
     assert proc.returncode == 0 and proc.stdout.split() == expected.split(), proc.stderr[-500:]
 

@@ -11,11 +11,13 @@ from importlib.metadata import PackageNotFoundError, version
 # once, when it is first imported, so it is set here only if torch is not imported yet, and
 # never over a value the user chose (THP_MEM_ALLOC_ENABLE=0 turns it off). It changes where
 # tensors live, not what is computed: runs are bit-identical either way. It needs Linux with
-# transparent huge pages in "madvise" or "always" mode (elsewhere nothing changes).
-huge_pages_set_here = "torch" not in _sys.modules and "THP_MEM_ALLOC_ENABLE" not in _os.environ
-"""Whether importing ehcama turned huge pages on (a child process inherits the variable)."""
-if huge_pages_set_here:
-    _os.environ["THP_MEM_ALLOC_ENABLE"] = "1"
+# transparent huge pages in "madvise" or "always" mode (elsewhere nothing changes). Child
+# processes inherit it, with a mark that it is this default and not the user's choice.
+if "torch" not in _sys.modules and "THP_MEM_ALLOC_ENABLE" not in _os.environ:
+    _os.environ["THP_MEM_ALLOC_ENABLE"] = _os.environ["EHCAMA_THP_DEFAULT"] = "1"
+huge_pages_by_default = _os.environ.get("EHCAMA_THP_DEFAULT") == "1" and _os.environ.get("THP_MEM_ALLOC_ENABLE") == "1"
+"""Whether THP_MEM_ALLOC_ENABLE is ehcama's default (set here or by an ehcama parent process)
+rather than a value the user chose."""
 
 try:
     __version__ = version("ehcama")

@@ -35,12 +35,10 @@ def cpu_model() -> str:
     return platform.processor() or platform.machine() or "unknown"
 
 
-def huge_pages() -> str | None:
-    """The kernel's transparent huge page mode (``always``, ``madvise`` or ``never``; None where
-    there is none to read): with ``THP_MEM_ALLOC_ENABLE=1`` (see ``ehcama/__init__.py``) torch
-    puts large tensors on huge pages unless it is ``never``."""
+def _chosen(path: str) -> str | None:
+    """The bracketed choice of a ``/sys`` setting (``always [madvise] never``), else None."""
     try:
-        with open("/sys/kernel/mm/transparent_hugepage/enabled", encoding="ascii") as handle:
+        with open(path, encoding="ascii", errors="replace") as handle:
             text = handle.read()
     except OSError:
         return None
@@ -48,20 +46,41 @@ def huge_pages() -> str | None:
     return chosen[0] if chosen else None
 
 
+def huge_pages() -> str | None:
+    """The kernel's transparent huge page mode (``always``, ``madvise`` or ``never``; None where
+    there is none to read): with ``THP_MEM_ALLOC_ENABLE=1`` (see ``ehcama/__init__.py``) torch
+    puts large tensors on huge pages unless it is ``never``."""
+    return _chosen("/sys/kernel/mm/transparent_hugepage/enabled")
+
+
+def usable_cpus() -> int | None:
+    """The CPUs this process may run on (its affinity mask), where the platform says."""
+    try:
+        return len(os.sched_getaffinity(0))
+    except (AttributeError, OSError):
+        return os.cpu_count()
+
+
 def describe_machine(device: str | torch.device = "cpu") -> dict[str, Any]:
-    """The processor, torch's CPU kernel set, logical CPUs, torch's intra-op threads now, the
-    huge-page setting of torch's allocator and the kernel's, and (on CUDA) the GPU's name."""
+    """The processor, torch's CPU kernel set, logical and usable CPUs, torch's intra-op threads
+    now, the huge-page variable for torch's allocator (its value now: torch read it when it was
+    imported) and the kernel's huge-page settings, and (on CUDA) the GPU's name."""
     info: dict[str, Any] = {
         "cpu": cpu_model(),
         "cpu_capability": torch.backends.cpu.get_cpu_capability(),
         "logical_cpus": os.cpu_count(),
+        "usable_cpus": usable_cpus(),
         "threads": torch.get_num_threads(),
         "thp_mem_alloc": os.environ.get("THP_MEM_ALLOC_ENABLE"),
         "huge_pages": huge_pages(),
+        "huge_pages_defrag": _chosen("/sys/kernel/mm/transparent_hugepage/defrag"),
         "os": platform.system(),
         "python": platform.python_version(),
     }
-    device = torch.device(device)
+    try:
+        device = torch.device(device)
+    except (RuntimeError, TypeError):  # not a device name ("auto"): a CPU description only
+        return info
     if device.type == "cuda" and torch.cuda.is_available():
         info["gpu"] = torch.cuda.get_device_name(device)
     return info

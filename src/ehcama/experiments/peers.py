@@ -37,6 +37,7 @@ from ehcama.config import TrainConfig
 from ehcama.envs.obs import ReconObs
 from ehcama.envs.recon import ReconEnv, resolve_device
 from ehcama.io import atomic_write, atomic_write_json
+from ehcama.machine import describe_machine
 
 PEERS: dict[str, str] = {"benchmarl-mappo": "mappo", "benchmarl-ippo": "ippo", "benchmarl-masac": "masac"}
 """Peer method name -> BenchMARL algorithm."""
@@ -156,6 +157,7 @@ def train_peer(peer: str, config: dict[str, Any], run_dir: Path) -> dict[str, An
     atomic_write_json(run_dir / PEER_FILE, {
         "peer": peer, "config": config, "benchmarl_configs": _jsonable(configs), "result": result,
         "version": __version__, "benchmarl": benchmarl.__version__, "torch": torch.__version__,
+        "machine": describe_machine(resolve_device(cfg.device)),
     })  # fmt: skip
     return result
 

@@ -82,13 +82,32 @@ def _import_ray() -> Any:
     return ray
 
 
+def _huge_pages_env() -> dict[str, Any] | None:
+    """The runtime_env that gives the trials' processes the user's huge-page choice
+    (``THP_MEM_ALLOC_ENABLE``, see ``ehcama/__init__.py``) before they import torch, on a
+    cluster's other machines too; None when there is nothing to pass: the variable is unset or
+    ehcama's own default (each trial process sets that itself when it imports ehcama, and a
+    cluster node started with its own value keeps it), or the job's runtime_env already sets it
+    (``ray job submit --runtime-env-json``: Ray refuses to merge the same key twice)."""
+    import ehcama
+
+    value = os.environ.get("THP_MEM_ALLOC_ENABLE")
+    if value is None or ehcama.huge_pages_by_default:
+        return None
+    try:
+        job = json.loads(os.environ.get("RAY_JOB_CONFIG_JSON_ENV_VAR", "{}"))
+        if "THP_MEM_ALLOC_ENABLE" in ((job.get("runtime_env") or {}).get("env_vars") or {}):
+            return None
+    except (json.JSONDecodeError, AttributeError):
+        pass
+    return {"env_vars": {"THP_MEM_ALLOC_ENABLE": value}}
+
+
 def _connect(ray: Any, address: str | None, verbose: int) -> None:
     """Join the cluster at ``address``, else start a local Ray."""
     if ray.is_initialized():
         return
-    # the trials' processes get this driver's huge-page choice (ehcama/__init__.py) before they
-    # import torch, on a cluster's other machines too
-    huge = {"env_vars": {"THP_MEM_ALLOC_ENABLE": os.environ["THP_MEM_ALLOC_ENABLE"]}} if "THP_MEM_ALLOC_ENABLE" in os.environ else None
+    huge = _huge_pages_env()
     try:
         if address:
             ray.init(address=address, log_to_driver=verbose > 1, runtime_env=huge)
