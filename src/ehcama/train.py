@@ -457,17 +457,18 @@ class Trainer:
         cfg = self.cfg
         resumed = self._prepare_dir(resume)
         self._start = time.perf_counter()
+        where = machine_line(describe_machine(self.device))  # a resume may be on another machine
         if resumed:
             self.load_state_dict(load_checkpoint(self.checkpoint_path, map_location=self.device))
             self._truncate_logs()
             log.info("resumed %s at %d episodes from %s, device %s, on %s", cfg.method, self.episodes,
-                     self._in_run(self.checkpoint_path), self.device, machine_line(describe_machine(self.device)))
+                     self._in_run(self.checkpoint_path), self.device, where)
         else:
             for name in ("metrics.csv", "eval.csv"):  # a resume before the first checkpoint starts over
                 (self.run_dir / name).unlink(missing_ok=True)
             self.start_collection()
             log.info("training %s on %d UAVs, preset %s, seed %d, device %s, on %s", cfg.method, cfg.env.num_uavs,
-                     cfg.preset, cfg.seed, self.device, machine_line(describe_machine(self.device)))
+                     cfg.preset, cfg.seed, self.device, where)
         train_csv = CsvLog(self.run_dir / "metrics.csv", TRAIN_FIELDS)
         eval_csv = CsvLog(self.run_dir / "eval.csv", EVAL_FIELDS)
         writer = SummaryWriter(str(self.run_dir / "tb"), purge_step=self.episodes + 1 if resumed else None)
