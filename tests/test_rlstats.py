@@ -9,6 +9,7 @@ from scipy import stats
 
 from ehcama.experiments.rlstats import (
     improvement_probabilities,
+    interquartile_mean,
     iqm_intervals,
     probability_of_improvement,
 )
@@ -63,3 +64,13 @@ def test_the_vectorised_probability_equals_rliables():
     y = rng.integers(0, 4, size=(3, 12)).astype(float)
     assert probability_of_improvement(x, y) == pytest.approx(metrics.probability_of_improvement(x, y))
     assert probability_of_improvement(x, x) == pytest.approx(0.5)
+
+
+def test_the_lean_iqm_equals_rliables_to_the_last_bit():
+    from rliable import metrics
+
+    rng = np.random.default_rng(3)
+    shapes = [(1, 1), (1, 3), (2, 2), (3, 5), (5, 100), (7, 33), (4, 1)]
+    for shape in shapes:
+        for scores in (rng.normal(size=shape), rng.integers(0, 3, size=shape).astype(float)):  # ties too
+            assert interquartile_mean(scores) == float(metrics.aggregate_iqm(scores)), shape

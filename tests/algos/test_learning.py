@@ -30,6 +30,11 @@ kernels and the BLAS pick their code by CPU) and RL training is chaotic, so a se
 on one CPU may still be at its start on another after this budget (HAMA, seed 0: +431.0 on the
 machines this was first measured on, -193.9 on a later AVX-512 one, where it learns again with
 ATEN_CPU_CAPABILITY=default; seed 1 learns on both)."""
+FIRST = {"hama": 1}
+"""The seed a method tries first where another one is known to stay at its start on the machines
+measured (HAMA, seed 0: -193.9 on the AVX-512 machine and -203.9 -> -193.8 on an AMD EPYC with
+AVX2, where seed 1 learns): the same check, without a run that is known to fail first (a
+learning check is the suite's longest kind of test)."""
 BUDGET = {"sac": 160, "ddpg": 320, "dhcama": 320, "hama": 320, "variant-a": 320, "maddpg": 1280}
 """Training episodes (6 UAVs, 8 envs, d = 32) after which the method must beat its untrained self."""
 
@@ -45,7 +50,7 @@ def test_method_learns_beyond_its_untrained_self(tmp_path, method):
         eval_every=0, final_eval_episodes=32, gif=False, threads=1,
     )  # fmt: skip
     runs = []
-    for seed in SEEDS:
+    for seed in sorted(SEEDS, key=lambda s: s != FIRST.get(method, SEEDS[0])):
         trainer = Trainer(replace(cfg, seed=seed), tmp_path / f"seed{seed}", progress=False)
         before = trainer.evaluate(32, deterministic=True)["return"]["mean"]
         result = trainer.train()

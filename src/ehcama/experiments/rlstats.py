@@ -53,6 +53,19 @@ def _check(key: object, scores: np.ndarray) -> np.ndarray:
     return scores
 
 
+def interquartile_mean(scores: np.ndarray) -> float:
+    """The interquartile mean (25% trimmed mean) of every entry of ``scores``: rliable's
+    ``aggregate_iqm``, which is ``scipy.stats.trim_mean(scores, 0.25, axis=None)``, computed with
+    the same NumPy operations (the same partition and mean), so the value is the same to the
+    last bit (``tests/test_rlstats.py`` compares them). Written out because the bootstrap calls
+    it once per replication and cell, and scipy's argument and NaN-policy wrapper cost about
+    0.4 ms a call: 14 s of the 22 s that a smoke grid's tables took to write."""
+    a = np.ravel(scores)
+    cut = int(0.25 * a.size)
+    kept = np.partition(a, (cut, a.size - cut - 1))[cut : a.size - cut]
+    return float(np.mean(kept))
+
+
 def iqm_intervals(
     scores: Mapping[str, np.ndarray], reps: int = DEFAULT_REPS, seed: int = 0
 ) -> dict[str, tuple[float, float, float]]:
@@ -63,10 +76,10 @@ def iqm_intervals(
         reps: bootstrap replications.
         seed: seed of the bootstrap (the same seed gives the same intervals).
     """
-    library, metrics = _rliable()
+    library, _ = _rliable()
     checked = {k: _check(k, v) for k, v in scores.items()}
     with _seeded(seed):
-        point, interval = library.get_interval_estimates(checked, lambda x: np.array([metrics.aggregate_iqm(x)]), reps=reps)
+        point, interval = library.get_interval_estimates(checked, lambda x: np.array([interquartile_mean(x)]), reps=reps)
     return {k: (float(point[k][0]), float(interval[k][0][0]), float(interval[k][1][0])) for k in checked}
 
 
