@@ -183,7 +183,9 @@ def test_ehcama_learns_beyond_its_untrained_self_and_random(tmp_path):
         threads=1,  # the same run in any process and on any worker count (tests/algos/test_learning.py)
     )  # fmt: skip
     runs = []
-    for seed in (0, 1):  # one of two seeds: see SEEDS in tests/algos/test_learning.py
+    # one of two seeds (see SEEDS in tests/algos/test_learning.py), seed 1 first: seed 0 stays below
+    # random + 20 on the AVX-512 machine and on an AMD EPYC with AVX2 (-217.6 -> -14.0, random 31.9)
+    for seed in (1, 0):
         trainer = Trainer(replace(cfg, seed=seed), tmp_path / f"seed{seed}", progress=False)
         before = trainer.evaluate(32, deterministic=True)["return"]["mean"]
         result = trainer.train()
