@@ -30,11 +30,11 @@ kernels and the BLAS pick their code by CPU) and RL training is chaotic, so a se
 on one CPU may still be at its start on another after this budget (HAMA, seed 0: +431.0 on the
 machines this was first measured on, -193.9 on a later AVX-512 one, where it learns again with
 ATEN_CPU_CAPABILITY=default; seed 1 learns on both)."""
-FIRST = {"hama": 1}
-"""The seed a method tries first where another one is known to stay at its start on the machines
-measured (HAMA, seed 0: -193.9 on the AVX-512 machine and -203.9 -> -193.8 on an AMD EPYC with
-AVX2, where seed 1 learns): the same check, without a run that is known to fail first (a
-learning check is the suite's longest kind of test)."""
+FIRST = {"hama": 1, "ddpg": 1}
+"""The seed a method tries first where seed 0 is known to fail on the machines measured (HAMA:
+-193.9 on the AVX-512 machine and -203.9 -> -193.8 on an AMD EPYC with AVX2; DDPG: -199.0 ->
+-154.5 on the AVX2 one, short of the 50; seed 1 learns there, and HAMA's on both): the same
+check, without a run known to fail first (a learning check is the suite's longest kind of test)."""
 BUDGET = {"sac": 160, "ddpg": 320, "dhcama": 320, "hama": 320, "variant-a": 320, "maddpg": 1280}
 """Training episodes (6 UAVs, 8 envs, d = 32) after which the method must beat its untrained self."""
 
