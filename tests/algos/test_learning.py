@@ -50,7 +50,8 @@ def test_method_learns_beyond_its_untrained_self(tmp_path, method):
         eval_every=0, final_eval_episodes=32, gif=False, threads=1,
     )  # fmt: skip
     runs = []
-    for seed in sorted(SEEDS, key=lambda s: s != FIRST.get(method, SEEDS[0])):
+    first = FIRST.get(method, SEEDS[0])
+    for seed in (first, *(s for s in SEEDS if s != first)):
         trainer = Trainer(replace(cfg, seed=seed), tmp_path / f"seed{seed}", progress=False)
         before = trainer.evaluate(32, deterministic=True)["return"]["mean"]
         result = trainer.train()

@@ -27,9 +27,9 @@ DEFAULT_REPS = 2_000
 
 
 def _rliable():  # imported on use: rliable pulls arch, statsmodels and pandas
-    from rliable import library, metrics
+    from rliable import library
 
-    return library, metrics
+    return library
 
 
 @contextmanager
@@ -76,7 +76,7 @@ def iqm_intervals(
         reps: bootstrap replications.
         seed: seed of the bootstrap (the same seed gives the same intervals).
     """
-    library, _ = _rliable()
+    library = _rliable()
     checked = {k: _check(k, v) for k, v in scores.items()}
     with _seeded(seed):
         point, interval = library.get_interval_estimates(checked, lambda x: np.array([interquartile_mean(x)]), reps=reps)
@@ -102,7 +102,7 @@ def improvement_probabilities(
     The matrices must have the same number of episodes (columns: episode k of each seed is the
     same episode for every method); the numbers of seeds may differ.
     """
-    library, metrics = _rliable()
+    library = _rliable()
     ref = _check("reference", reference)
     pairs = {}
     for name, other in others.items():
