@@ -7,10 +7,20 @@
 # later experiment: its result.json is then from before) is left for a later pass, and the
 # others' locks are held until they are committed, so that a commit never holds half of a
 # trial's files; the experiment's result files are also committed alone when they have changed
-# since. Usage: scripts/commit_trials.sh DIR [--loop SECONDS]
+# since.
+#
+# --in-flight (one pass, at the end of a session): also the trials still training, each with its
+# last checkpoint without the replay (`ehcama checkpoint`: run/portable.pt, a few MiB), so that the
+# same experiment command continues them on another machine, from that checkpoint with a refilled
+# replay (not an exact resume; train.log and eval.json say so). Their logs are copied as they
+# are: a row cut short while it was written is dropped at the resume, as are the rows after the
+# checkpoint. Runs `ehcama` from the PATH, or the command in $EHCAMA (`python -m ehcama.cli`).
+# Usage: scripts/commit_trials.sh DIR [--loop SECONDS | --in-flight]
 set -uo pipefail  # no -e: one failed git call (a busy index) must not end the loop
-usage="usage: scripts/commit_trials.sh DIR [--loop SECONDS]"
-[[ $# -eq 1 || ($# -eq 3 && $2 == --loop) ]] || { echo "$usage" >&2; exit 2; }
+usage="usage: scripts/commit_trials.sh DIR [--loop SECONDS | --in-flight]"
+[[ $# -eq 1 || ($# -eq 3 && $2 == --loop) || ($# -eq 2 && $2 == --in-flight) ]] || { echo "$usage" >&2; exit 2; }
+inflight=0
+[[ ${2:-} == --in-flight ]] && inflight=1 && set -- "$1"
 every=${3:-0}
 [[ $every =~ ^[0-9]+$ ]] || { echo "--loop takes a whole number of seconds, got '$every'" >&2; exit 2; }
 [[ -d $1 ]] || { echo "DIR must be an experiment directory, got '$1'" >&2; exit 2; }
@@ -35,6 +45,22 @@ take() {
 }
 release() { local fd; for fd in "${locks[@]}"; do exec {fd}<&-; done; locks=(); }
 while true; do
+  if ((inflight)); then
+    names=() flying=()
+    read -r -a ehcama <<< "${EHCAMA:-ehcama}"
+    "${ehcama[@]}" checkpoint "$dir" || { echo "ehcama checkpoint $dir failed: nothing committed" >&2; exit 1; }
+    for trial in "$dir"/trials/*; do
+      [[ -e $trial/result.json || ! -e $trial/run/portable.pt ]] && continue  # finished, or no checkpoint yet
+      for name in spec.json run/config.json run/metrics.csv run/eval.csv run/train.log run/portable.pt; do
+        [[ -e $trial/$name ]] && flying+=("$trial/$name")
+      done
+      names+=("$(basename "$trial")")
+    done
+    if ((${#names[@]})); then
+      git add -- "${flying[@]}" && git commit -q -m "$(basename "$dir") grid: trials in flight ${names[*]}, with their portable checkpoints" -- "${flying[@]}" \
+        && echo "committed in flight: ${names[*]}"
+    fi
+  fi
   added=() paths=()
   for result in "$dir"/trials/*/result.json; do
     trial=$(dirname "$result")

@@ -38,10 +38,11 @@ class Interrupted(Exception):
 
 
 @pytest.fixture
-def interrupt_after_checkpoint() -> Callable[[TrainConfig, Path, int], Trainer]:
-    """Train ``cfg`` into ``run_dir`` and stop right after its ``n``-th checkpoint."""
+def interrupt_after_checkpoint() -> Callable[..., Trainer]:
+    """Train ``cfg`` into ``run_dir`` (``resume=True``: continue it) and stop right after its
+    ``n``-th checkpoint."""
 
-    def run(cfg: TrainConfig, run_dir: Path, n: int) -> Trainer:
+    def run(cfg: TrainConfig, run_dir: Path, n: int, resume: bool = False) -> Trainer:
         trainer = Trainer(cfg, run_dir, progress=False)
         original = trainer.checkpoint
         written = []
@@ -54,7 +55,7 @@ def interrupt_after_checkpoint() -> Callable[[TrainConfig, Path, int], Trainer]:
 
         trainer.checkpoint = checkpoint_then_stop  # type: ignore[method-assign]
         with pytest.raises(Interrupted):
-            trainer.train()
+            trainer.train(resume=resume)
         return trainer
 
     return run

@@ -153,6 +153,67 @@ def test_resume_without_the_replay_continues_and_says_so(tmp_path, caplog):
     assert "not an exact resume" in caplog.text
 
 
+def test_a_portable_checkpoint_continues_a_run_on_a_machine_without_its_checkpoints(tmp_path, capsys, caplog, interrupt_after_checkpoint):
+    cfg = replace(preset("smoke"), device="cpu", episodes=16, checkpoint_every=4, eval_every=4, final_eval_episodes=2)
+    run = tmp_path / "run"
+    interrupt_after_checkpoint(cfg, run, 2)
+    code, out, err = run_cli(capsys, "checkpoint", str(run))
+    assert code == 0 and err == "" and out.startswith(f"wrote {run / 'portable.pt'} (8 episodes, "), out
+    portable, last = load_checkpoint(run / "portable.pt"), load_checkpoint(run / "checkpoints" / "last.pt")
+    assert portable["buffer"] is None and last["buffer"] is not None
+    assert (run / "portable.pt").stat().st_size < (run / "checkpoints" / "last.pt").stat().st_size / 2
+    assert torch.equal(portable["rng"]["torch"], last["rng"]["torch"]) and portable["counters"] == last["counters"]
+
+    # another machine: the small files and portable.pt, with a metrics row cut short by the copy
+    moved = tmp_path / "elsewhere" / "run"
+    moved.mkdir(parents=True)
+    for name in ("config.json", "metrics.csv", "eval.csv", "train.log", "portable.pt"):
+        shutil.copy(run / name, moved / name)
+    with open(moved / "metrics.csv", "a") as handle:
+        handle.write("1")
+    before = rows(moved / "metrics.csv")[:-1]
+    caplog.clear()
+    result = Trainer(cfg, moved, progress=False).train(resume=True)
+    assert result["train_episodes"] == 16 and result["replay_refilled_at"] == [8]
+    assert json.loads((moved / "eval.json").read_text())["replay_refilled_at"] == [8]
+    assert "from portable.pt (in the run directory)" in caplog.text and "not an exact resume" in caplog.text
+    assert not (moved / "portable.pt").exists() and (moved / POLICY_FILE).is_file()  # finished: superseded
+    after = rows(moved / "metrics.csv")
+    assert after[: len(before)] == before and all(None not in r.values() for r in after)  # the cut row dropped
+    episodes = [int(r["episode"]) for r in after]
+    assert episodes == sorted(set(episodes)) and episodes[-1] == 16
+
+
+def test_a_resume_takes_the_checkpoint_that_is_further_on(tmp_path, capsys, caplog, interrupt_after_checkpoint):
+    cfg = replace(preset("smoke"), device="cpu", episodes=16, checkpoint_every=4, eval_every=4, final_eval_episodes=2)
+    run = tmp_path / "run"
+    interrupt_after_checkpoint(cfg, run, 1)
+    assert run_cli(capsys, "checkpoint", str(run))[0] == 0
+    interrupt_after_checkpoint(cfg, run, 1, resume=True)  # one more checkpoint: last.pt is now ahead of portable.pt
+    caplog.clear()
+    result = Trainer(cfg, run, progress=False).train(resume=True)
+    assert "replay_refilled_at" not in result and "not an exact resume" not in caplog.text
+    assert "resumed ehcama at 8 episodes from checkpoints/last.pt" in caplog.text
+
+
+def test_ehcama_checkpoint_refuses_what_it_cannot_write_in_one_line(tmp_path, capsys, reference_run):
+    code, _, err = run_cli(capsys, "checkpoint", str(reference_run))
+    assert code == 2 and err == f"ehcama: error: {reference_run} has finished: its policy.pt and checkpoints/last.pt are what it leaves\n"
+    code, _, err = run_cli(capsys, "checkpoint", str(tmp_path))
+    assert code == 2 and err.count("\n") == 1 and "is not a run, trial or experiment directory" in err
+    fresh = tmp_path / "fresh"
+    fresh.mkdir()
+    shutil.copy(reference_run / "config.json", fresh / "config.json")
+    code, _, err = run_cli(capsys, "checkpoint", str(fresh))
+    assert code == 2 and err.count("\n") == 1 and "has no checkpoint yet" in err
+    # an experiment directory: each unfinished trial, the others named and skipped
+    experiment = tmp_path / "experiment"
+    for name, source in (("done", reference_run), ("fresh", fresh)):
+        shutil.copytree(source, experiment / "trials" / name / "run")
+    code, out, err = run_cli(capsys, "checkpoint", str(experiment))
+    assert code == 0 and err == "" and out.count("skipped: ") == 2 and not list(experiment.rglob("portable.pt")), out
+
+
 # ---------------------------------------------------------------------------- one writer
 def files(directory: Path) -> dict[str, bytes]:
     return {str(p.relative_to(directory)): p.read_bytes() for p in sorted(directory.rglob("*")) if p.is_file()}

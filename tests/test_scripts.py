@@ -134,6 +134,41 @@ def test_commit_trials_commits_finished_trials_and_leaves_held_and_running_ones(
                                            "x grid: finished trials a-n20-s0"]  # fmt: skip
 
 
+@pytest.mark.skipif(shutil.which("git") is None, reason="needs git")
+def test_commit_trials_in_flight_commits_running_trials_with_a_portable_checkpoint(tmp_path, interrupt_after_checkpoint):
+    import os
+    from dataclasses import replace
+
+    from ehcama.config import preset
+    from ehcama.io import load_checkpoint
+
+    repo = tmp_path / "repo"
+    (repo / "scripts").mkdir(parents=True)
+    shutil.copy(ROOT / "scripts" / "commit_trials.sh", repo / "scripts")
+    for args in (["init", "-q"], ["config", "user.email", "t@example.org"], ["config", "user.name", "t"]):
+        subprocess.run(["git", *args], cwd=repo, check=True, timeout=60)
+    (repo / ".gitignore").write_text("/docs/results/*/trials/*/run/checkpoints/\n")
+    trials = repo / "docs" / "results" / "x" / "trials"
+    _trial(trials / "a-n20-s0", "a", 0, [0.1], [1.0])
+    (trials / "b-n20-s0").mkdir()
+    (trials / "b-n20-s0" / "spec.json").write_text("{}\n")
+    cfg = replace(preset("smoke"), device="cpu", episodes=12, checkpoint_every=4, eval_every=4, final_eval_episodes=2)
+    interrupt_after_checkpoint(cfg, trials / "b-n20-s0" / "run", 1)  # in flight, at 4 episodes
+    env = {**os.environ, "EHCAMA": f"{sys.executable} -m ehcama.cli"}
+    proc = subprocess.run(["bash", str(repo / "scripts" / "commit_trials.sh"), str(trials.parent), "--in-flight"],
+                          cwd=repo, capture_output=True, text=True, timeout=300, env=env)  # fmt: skip
+    assert proc.returncode == 0, proc.stderr
+    assert "committed in flight: b-n20-s0" in proc.stdout and "committed a-n20-s0" in proc.stdout, proc.stdout
+    listed = subprocess.run(["git", "ls-files"], cwd=repo, capture_output=True, text=True, check=True, timeout=60).stdout.split()
+    flying = "docs/results/x/trials/b-n20-s0/"
+    assert {flying + f for f in ("spec.json", "run/config.json", "run/metrics.csv", "run/eval.csv", "run/train.log", "run/portable.pt")} <= set(listed)
+    assert not any("checkpoints" in f for f in listed) and "docs/results/x/trials/a-n20-s0/result.json" in listed
+    assert load_checkpoint(trials / "b-n20-s0" / "run" / "portable.pt")["counters"]["episodes"] == 4
+    bad = subprocess.run(["bash", str(repo / "scripts" / "commit_trials.sh"), str(trials.parent), "--in-flight", "x"],
+                         cwd=repo, capture_output=True, text=True, timeout=60)  # fmt: skip
+    assert bad.returncode == 2 and bad.stderr.startswith("usage: ")
+
+
 def test_actor_drift_says_how_far_an_actor_moved_between_checkpoints(tmp_path, interrupt_after_checkpoint):
     from dataclasses import replace
 

@@ -396,6 +396,42 @@ def plot(directory: Path) -> None:
 
 @app.command()
 @click.argument("paths", nargs=-1, required=True, type=click.Path(path_type=Path))
+def checkpoint(paths: tuple[Path, ...]) -> None:
+    """Write portable.pt of unfinished runs: the last checkpoint without its replay.
+
+    A few MiB instead of hundreds, written into the run directory beside the small files that
+    are copied or committed, so that the run continues on a machine its checkpoints/ never
+    reached (`ehcama train --resume DIR`, or the same experiment command again), with its replay
+    refilled: not an exact resume, and train.log and eval.json say so. PATHS are run directories,
+    or experiment or trial directories (each unfinished trial with a checkpoint; the others are
+    named and skipped). Safe while the runs train.
+    """
+    from ehcama.train import write_portable
+
+    runs: list[tuple[Path, bool]] = []  # (run directory, named directly)
+    for path in paths:
+        if (path / "config.json").is_file():
+            runs.append((path, True))
+        elif (path / "run" / "config.json").is_file():
+            runs.append((path / "run", True))
+        elif (path / "trials").is_dir():
+            runs.extend((trial / "run", False) for trial in sorted((path / "trials").iterdir()) if (trial / "run" / "config.json").is_file())
+        else:
+            _fail(f"{path} is not a run, trial or experiment directory (no config.json, run/config.json or trials/)")
+    for run_dir, named in runs:
+        try:
+            written, episodes = write_portable(run_dir)
+        except ValueError as exc:
+            if named:
+                raise
+            click.echo(f"skipped: {exc}")
+            continue
+        size = written.stat().st_size / 2**20
+        click.echo(f"wrote {written} ({episodes} episodes, {size:.1f} MiB)")
+
+
+@app.command()
+@click.argument("paths", nargs=-1, required=True, type=click.Path(path_type=Path))
 @click.option("--out", default=None, type=click.Path(path_type=Path),
               help="Write OUT.md (the table) and OUT.png (the curves) besides printing the table.")
 @click.option("--tolerance", default=None, type=float, help="Spread allowed, as a fraction of heuristic minus random return (default 0.05).")

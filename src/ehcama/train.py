@@ -8,6 +8,7 @@ A run directory holds::
     eval.csv           periodic evaluations (mean action and sampled)
     tb/                TensorBoard events
     checkpoints/       last.pt (written atomically, state dicts only)
+    portable.pt        last.pt without the replay, while unfinished (``ehcama checkpoint DIR``)
     policy.pt          the trained actor alone (``ehcama.agent.POLICY_FILE``), once training ends
     eval.json, eval.md final evaluation next to the reference policies
     learning_curve.png, swarm.gif, swarm.png
@@ -73,6 +74,18 @@ def use_threads(threads: int) -> None:
     torch.set_num_threads(threads if threads > 0 else 1)
 
 
+PORTABLE_FILE = "portable.pt"
+"""An unfinished run's last checkpoint without its replay: a few MiB at d = 64, against hundreds
+with it (750 MiB for the 50K-timeslot replay at N = 50). Written on demand by ``ehcama checkpoint
+DIR`` (:func:`write_portable`) into the run directory, outside ``checkpoints/``, so that it travels
+with the small files an experiment grid commits and lets a run continue on a machine its
+checkpoints never reached. A resume reads it when it is further on than ``checkpoints/last.pt``
+(or there is none): the run continues with an empty replay, refilled from its own policy as in the
+warm-up, which is not an exact resume; train.log says so and ``eval.json`` lists the episodes at
+which it happened (``replay_refilled_at``). Removed when the run finishes (``policy.pt`` and the
+final ``last.pt`` supersede it)."""
+
+
 EVAL_SEED_OFFSET = 1_000_003
 """Evaluation environments use ``seed + EVAL_SEED_OFFSET``: never the training episodes."""
 
@@ -131,6 +144,18 @@ def describe_run(cfg: TrainConfig, device: str | torch.device = "cpu") -> dict[s
     }
 
 
+def _complete(row: dict[Any, Any]) -> bool:
+    """Whether a CSV row read back has every field and a number for its episode: a row cut short
+    (a copy of the file taken while the row was written, then committed) is dropped at a resume."""
+    if None in row or None in row.values():  # (csv.DictReader's marks of too many / too few fields)
+        return False
+    try:
+        float(row["episode"])
+    except (KeyError, ValueError):
+        return False
+    return True
+
+
 class Trainer:
     """Trains ``cfg.method`` into ``run_dir``.
 
@@ -187,6 +212,7 @@ class Trainer:
         self._next_eval = float(cfg.eval_every or math.inf)
         self._next_ckpt = float(cfg.checkpoint_every or math.inf)
         self._wall_offset = 0.0
+        self._refills: list[int] = []  # episodes at which a resume continued with an empty replay
         self._start = time.perf_counter()
 
     # ------------------------------------------------------------------ one update
@@ -316,6 +342,7 @@ class Trainer:
                 "episodes": self.episodes, "timeslots": self.timeslots, "updates": self.updates,
                 "update_debt": self.update_debt, "last_eval": self._last_eval,
                 "next_eval": self._next_eval, "next_checkpoint": self._next_ckpt, "wall": self._wall(),
+                "replay_refilled_at": list(self._refills),
             },  # fmt: skip
             "last_stats": dict(self.last_stats),
             "rng": {"act": self.act_gen.get_state(), "sample": self.sample_gen.get_state(), "torch": torch.get_rng_state()},
@@ -325,10 +352,12 @@ class Trainer:
             "rollout": self.rollout.state_dict() if self.rollout is not None else None,
         }
 
-    def load_state_dict(self, payload: dict[str, Any]) -> None:
-        """Restore :meth:`state_dict` (a checkpoint of this run's config)."""
+    def load_state_dict(self, payload: dict[str, Any], source: Path | None = None) -> None:
+        """Restore :meth:`state_dict` (a checkpoint of this run's config; ``source``: the file it
+        was read from, for the errors, by default ``checkpoints/last.pt``)."""
+        source = self.checkpoint_path if source is None else source
         if payload.get("config") != self.cfg.to_dict():
-            raise ValueError(f"{self.checkpoint_path} was written with a different config than {self.run_dir / 'config.json'}")
+            raise ValueError(f"{source} was written with a different config than {self.run_dir / 'config.json'}")
         try:
             self.learner.load_state_dict(payload["learner"])
             for name, opt in self.optimizers.items():
@@ -337,6 +366,7 @@ class Trainer:
             self.episodes, self.timeslots, self.updates = int(c["episodes"]), int(c["timeslots"]), int(c["updates"])
             self.update_debt, self._last_eval = float(c["update_debt"]), int(c["last_eval"])
             self._next_eval, self._next_ckpt, self._wall_offset = float(c["next_eval"]), float(c["next_checkpoint"]), float(c["wall"])
+            self._refills = [int(e) for e in c.get("replay_refilled_at", ())]  # (absent before portable.pt)
             self._stats = {k: float(v) for k, v in payload["last_stats"].items()}
             self.act_gen.set_state(payload["rng"]["act"].cpu())
             self.sample_gen.set_state(payload["rng"]["sample"].cpu())
@@ -354,9 +384,10 @@ class Trainer:
                 assert self.buffer is not None
                 self.buffer.start(self._obs, self._hidden)
                 self.update_debt = 0.0
+                self._refills.append(self.episodes)
         except (KeyError, TypeError, RuntimeError) as exc:
             first = str(exc).strip().splitlines()[0] if str(exc).strip() else type(exc).__name__
-            raise ValueError(f"{self.checkpoint_path} does not match this run ({type(exc).__name__}: {first})") from None
+            raise ValueError(f"{source} does not match this run ({type(exc).__name__}: {first})") from None
 
     def checkpoint(self) -> None:
         """Write ``checkpoints/last.pt`` atomically, after checking that every parameter is finite."""
@@ -411,7 +442,21 @@ class Trainer:
         log.addHandler(handler)
         log.setLevel(logging.INFO)
         self._log_handler = handler
-        return resume and self.checkpoint_path.is_file()
+        return resume
+
+    def _resume_payload(self) -> tuple[dict[str, Any], Path] | None:
+        """The checkpoint a resume continues from: ``checkpoints/last.pt``, or ``portable.pt``
+        when that is further on (brought from the machine that trained further) or the only one;
+        None when there is neither (killed before the first checkpoint: start over)."""
+        found = []
+        for path in (self.checkpoint_path, self.run_dir / PORTABLE_FILE):
+            if path.is_file():
+                payload = load_checkpoint(path, map_location=self.device)
+                found.append((int(payload.get("counters", {}).get("episodes", -1)), len(found), payload, path))
+        if not found:
+            return None
+        _, _, payload, path = max(found, key=lambda f: (f[0], -f[1]))  # a tie: last.pt, the exact one
+        return payload, path
 
     def _checkpoint_bytes(self) -> int:
         params = sum(p.numel() * p.element_size() for p in self.learner.parameters())
@@ -429,7 +474,7 @@ class Trainer:
                 fields = list(rows[0].keys()) if rows else None
             if fields is None:
                 continue
-            keep = [r for r in rows if float(r["episode"]) <= self.episodes]
+            keep = [r for r in rows if _complete(r) and float(r["episode"]) <= self.episodes]
             buf = io.StringIO()
             writer = csv.DictWriter(buf, fieldnames=fields)
             writer.writeheader()
@@ -455,14 +500,17 @@ class Trainer:
         from torch.utils.tensorboard import SummaryWriter
 
         cfg = self.cfg
-        resumed = self._prepare_dir(resume)
+        source = self._resume_payload() if self._prepare_dir(resume) else None
+        resumed = source is not None
         self._start = time.perf_counter()
         where = machine_line(describe_machine(self.device))  # a resume may be on another machine
-        if resumed:
-            self.load_state_dict(load_checkpoint(self.checkpoint_path, map_location=self.device))
+        if source is not None:
+            payload, path = source
+            self.load_state_dict(payload, path)
+            del payload, source  # (the replay it held is in self.buffer now)
             self._truncate_logs()
             log.info("resumed %s at %d episodes from %s, device %s, on %s", cfg.method, self.episodes,
-                     self._in_run(self.checkpoint_path), self.device, where)
+                     self._in_run(path), self.device, where)
         else:
             for name in ("metrics.csv", "eval.csv"):  # a resume before the first checkpoint starts over
                 (self.run_dir / name).unlink(missing_ok=True)
@@ -539,8 +587,10 @@ class Trainer:
             rows[name] = summarize(per_episode, seed=cfg.seed)
         result = {"episodes": cfg.final_eval_episodes, "eval_seed": seed, "uavs": cfg.env.num_uavs,
                   "train_wall_s": round(wall, 1), "train_episodes": self.episodes, "updates": self.updates,
+                  **({"replay_refilled_at": list(self._refills)} if self._refills else {}),
                   "results": rows}  # fmt: skip
         atomic_write_json(self.run_dir / "eval.json", result)
+        (self.run_dir / PORTABLE_FILE).unlink(missing_ok=True)  # superseded by policy.pt and last.pt
         atomic_write_text(self.run_dir / "eval.md", results_markdown(rows, cfg.final_eval_episodes, cfg.env.num_uavs))
         learning_curve(self.run_dir)
         if cfg.gif:
@@ -575,9 +625,38 @@ def train(cfg: TrainConfig, run_dir: Path, progress: bool = True, threads: int |
     return Trainer(cfg, run_dir, progress=progress, threads=threads).train()
 
 
+def write_portable(run_dir: Path) -> tuple[Path, int]:
+    """Write ``PORTABLE_FILE`` of an unfinished run from its ``checkpoints/last.pt``: the same
+    state without the replay, atomically; returns the file and its episodes. Safe while the run
+    trains (its checkpoints are replaced atomically, and this file is only read at a resume).
+
+    Raises:
+        ValueError: one line, when ``run_dir`` is not a run, has finished, or has no checkpoint.
+    """
+    from ehcama.agent import read_run_config
+
+    run_dir = Path(run_dir)
+    read_run_config(run_dir)  # a run directory, or a one-line error
+    if (run_dir / "eval.json").is_file():
+        raise ValueError(f"{run_dir} has finished: its policy.pt and checkpoints/last.pt are what it leaves")
+    last = run_dir / "checkpoints" / "last.pt"
+    if not last.is_file():
+        raise ValueError(f"{run_dir} has no checkpoint yet (checkpoints/last.pt): nothing to write")
+    payload = load_checkpoint(last)
+    payload.pop("format", None)  # (save_checkpoint writes it again)
+    payload["buffer"] = None
+    path = run_dir / PORTABLE_FILE
+    try:
+        save_checkpoint(path, payload)
+    except OSError as exc:
+        raise ValueError(f"cannot write {path}: {exc.strerror}") from None
+    return path, int(payload["counters"]["episodes"])
+
+
 def resume(run_dir: Path, progress: bool = True, threads: int | None = None) -> dict[str, Any]:
-    """Continue the run in ``run_dir`` from its last checkpoint (or start it over when it was
-    killed before the first one); returns its final evaluation."""
+    """Continue the run in ``run_dir`` from its last checkpoint, or from ``PORTABLE_FILE`` when
+    that is further on (or start it over when it was killed before the first one); returns its
+    final evaluation."""
     from ehcama.agent import read_run_config
 
     run_dir = Path(run_dir)
