@@ -12,9 +12,10 @@
 # --in-flight (one pass, at the end of a session): also the trials still training, each with its
 # last checkpoint without the replay (`ehcama checkpoint`: run/portable.pt, a few MiB), so that the
 # same experiment command continues them on another machine, from that checkpoint with a refilled
-# replay (not an exact resume; train.log and eval.json say so). Their logs are copied as they
-# are: a row cut short while it was written is dropped at the resume, as are the rows after the
-# checkpoint. Runs `ehcama` from the PATH, or the command in $EHCAMA (`python -m ehcama.cli`).
+# replay (not an exact resume; train.log and eval.json say so), and the trials trained but still
+# being evaluated (their eval.json and policy.pt). Their logs are copied as they are: the rows
+# after the checkpoint, a row cut short among them, are dropped at the resume. Exits 1 when
+# something could not be committed (the rest is). Runs `ehcama` from the PATH, or the command in $EHCAMA (`python -m ehcama.cli`).
 # Usage: scripts/commit_trials.sh DIR [--loop SECONDS | --in-flight]
 set -uo pipefail  # no -e: one failed git call (a busy index) must not end the loop
 usage="usage: scripts/commit_trials.sh DIR [--loop SECONDS | --in-flight]"
@@ -44,21 +45,29 @@ take() {
   return 1
 }
 release() { local fd; for fd in "${locks[@]}"; do exec {fd}<&-; done; locks=(); }
+status=0
 while true; do
   if ((inflight)); then
     names=() flying=()
     read -r -a ehcama <<< "${EHCAMA:-ehcama}"
-    "${ehcama[@]}" checkpoint "$dir" || { echo "ehcama checkpoint $dir failed: nothing committed" >&2; exit 1; }
-    for trial in "$dir"/trials/*; do
-      [[ -e $trial/result.json || ! -e $trial/run/portable.pt ]] && continue  # finished, or no checkpoint yet
-      for name in spec.json run/config.json run/metrics.csv run/eval.csv run/train.log run/portable.pt; do
-        [[ -e $trial/$name ]] && flying+=("$trial/$name")
+    if ! "${ehcama[@]}" checkpoint "$dir"; then
+      echo "ehcama checkpoint $dir failed: the trials in flight are not committed (the finished ones are)" >&2
+      status=1
+    else
+      for trial in "$dir"/trials/*; do
+        [[ -e $trial/result.json ]] && continue  # finished: the pass below
+        # training (with its portable checkpoint), or trained and being evaluated (eval.json, policy.pt)
+        [[ -e $trial/run/portable.pt || -e $trial/run/eval.json ]] || continue
+        [[ -n $(git status --porcelain -- "$trial") ]] || continue
+        flying+=("$trial") names+=("$(basename "$trial")")
       done
-      names+=("$(basename "$trial")")
-    done
-    if ((${#names[@]})); then
-      git add -- "${flying[@]}" && git commit -q -m "$(basename "$dir") grid: trials in flight ${names[*]}, with their portable checkpoints" -- "${flying[@]}" \
-        && echo "committed in flight: ${names[*]}"
+      if ((${#names[@]})); then
+        if git add -- "${flying[@]}" && git commit -q -m "$(basename "$dir") grid: trials in flight ${names[*]}, with their portable checkpoints" -- "${flying[@]}"; then
+          echo "committed in flight: ${names[*]}"
+        else
+          status=1
+        fi
+      fi
     fi
   fi
   added=() paths=()
@@ -84,3 +93,4 @@ while true; do
   ((every > 0)) || break
   sleep "$every"
 done
+exit "$status"

@@ -186,14 +186,32 @@ def test_a_portable_checkpoint_continues_a_run_on_a_machine_without_its_checkpoi
 
 def test_a_resume_takes_the_checkpoint_that_is_further_on(tmp_path, capsys, caplog, interrupt_after_checkpoint):
     cfg = replace(preset("smoke"), device="cpu", episodes=16, checkpoint_every=4, eval_every=4, final_eval_episodes=2)
-    run = tmp_path / "run"
+    run, last = tmp_path / "run", tmp_path / "run" / "checkpoints" / "last.pt"
     interrupt_after_checkpoint(cfg, run, 1)
+    stale = tmp_path / "last-at-4.pt"
+    shutil.copy(last, stale)
     assert run_cli(capsys, "checkpoint", str(run))[0] == 0
     interrupt_after_checkpoint(cfg, run, 1, resume=True)  # one more checkpoint: last.pt is now ahead of portable.pt
+    exact = tmp_path / "exact"
+    shutil.copytree(run, exact)
     caplog.clear()
-    result = Trainer(cfg, run, progress=False).train(resume=True)
+    result = Trainer(cfg, exact, progress=False).train(resume=True)
     assert "replay_refilled_at" not in result and "not an exact resume" not in caplog.text
     assert "resumed ehcama at 8 episodes from checkpoints/last.pt" in caplog.text
+
+    # portable.pt brought from a machine that trained further, beside this machine's older last.pt
+    code, out, _ = run_cli(capsys, "checkpoint", str(run))
+    assert code == 0 and "(8 episodes, " in out
+    shutil.copy(stale, last)
+    code, out, _ = run_cli(capsys, "checkpoint", str(run))  # never replaced by the older state
+    assert code == 0 and out.startswith(f"kept {run / 'portable.pt'} (8 episodes, ") and "as far on as checkpoints/last.pt" in out
+    assert load_checkpoint(run / "portable.pt")["counters"]["episodes"] == 8
+    caplog.clear()
+    result = Trainer(cfg, run, progress=False).train(resume=True)
+    assert "resumed ehcama at 8 episodes from portable.pt" in caplog.text and result["replay_refilled_at"] == [8]
+    # the refilled replay waits for a warm-up (smoke: 100 timeslots, the 4 episodes after 8) before updates
+    updates = {int(r["episode"]): int(r["updates"]) for r in rows(run / "metrics.csv")}
+    assert updates[12] == updates[8] < updates[16], updates
 
 
 def test_ehcama_checkpoint_refuses_what_it_cannot_write_in_one_line(tmp_path, capsys, reference_run):
@@ -211,7 +229,9 @@ def test_ehcama_checkpoint_refuses_what_it_cannot_write_in_one_line(tmp_path, ca
     for name, source in (("done", reference_run), ("fresh", fresh)):
         shutil.copytree(source, experiment / "trials" / name / "run")
     code, out, err = run_cli(capsys, "checkpoint", str(experiment))
-    assert code == 0 and err == "" and out.count("skipped: ") == 2 and not list(experiment.rglob("portable.pt")), out
+    assert code == 0 and err == "" and not list(experiment.rglob("portable.pt")), out
+    assert out.splitlines() == [f"skipped: {experiment / 'trials' / 'fresh' / 'run'} has no checkpoint yet (checkpoints/last.pt): nothing to write",
+                                "skipped 1 finished trial"]  # fmt: skip
 
 
 # ---------------------------------------------------------------------------- one writer

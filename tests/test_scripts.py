@@ -154,15 +154,27 @@ def test_commit_trials_in_flight_commits_running_trials_with_a_portable_checkpoi
     (trials / "b-n20-s0" / "spec.json").write_text("{}\n")
     cfg = replace(preset("smoke"), device="cpu", episodes=12, checkpoint_every=4, eval_every=4, final_eval_episodes=2)
     interrupt_after_checkpoint(cfg, trials / "b-n20-s0" / "run", 1)  # in flight, at 4 episodes
-    env = {**os.environ, "EHCAMA": f"{sys.executable} -m ehcama.cli"}
-    proc = subprocess.run(["bash", str(repo / "scripts" / "commit_trials.sh"), str(trials.parent), "--in-flight"],
-                          cwd=repo, capture_output=True, text=True, timeout=300, env=env)  # fmt: skip
+    (trials / "c-n20-s0" / "run").mkdir(parents=True)  # trained, its evaluations at more N not done: no result.json
+    for name in ("config.json", "eval.json", "policy.pt"):
+        (trials / "c-n20-s0" / "run" / name).write_text("{}\n")
+
+    def commit(ehcama: str) -> subprocess.CompletedProcess[str]:
+        return subprocess.run(["bash", str(repo / "scripts" / "commit_trials.sh"), str(trials.parent), "--in-flight"],
+                              cwd=repo, capture_output=True, text=True, timeout=300, env={**os.environ, "EHCAMA": ehcama})  # fmt: skip
+
+    # `ehcama checkpoint` failing: the finished trials still land, the exit status says what did not
+    proc = commit("false")
+    assert proc.returncode == 1 and "the trials in flight are not committed" in proc.stderr and "committed a-n20-s0" in proc.stdout
+    proc = commit(f"{sys.executable} -m ehcama.cli")
     assert proc.returncode == 0, proc.stderr
-    assert "committed in flight: b-n20-s0" in proc.stdout and "committed a-n20-s0" in proc.stdout, proc.stdout
+    assert "committed in flight: b-n20-s0 c-n20-s0" in proc.stdout, proc.stdout
     listed = subprocess.run(["git", "ls-files"], cwd=repo, capture_output=True, text=True, check=True, timeout=60).stdout.split()
     flying = "docs/results/x/trials/b-n20-s0/"
     assert {flying + f for f in ("spec.json", "run/config.json", "run/metrics.csv", "run/eval.csv", "run/train.log", "run/portable.pt")} <= set(listed)
     assert not any("checkpoints" in f for f in listed) and "docs/results/x/trials/a-n20-s0/result.json" in listed
+    assert {"docs/results/x/trials/c-n20-s0/run/eval.json", "docs/results/x/trials/c-n20-s0/run/policy.pt"} <= set(listed)
+    proc = commit(f"{sys.executable} -m ehcama.cli")  # nothing changed since: no commit, no failure
+    assert proc.returncode == 0 and "committed" not in proc.stdout, (proc.stdout, proc.stderr)
     assert load_checkpoint(trials / "b-n20-s0" / "run" / "portable.pt")["counters"]["episodes"] == 4
     bad = subprocess.run(["bash", str(repo / "scripts" / "commit_trials.sh"), str(trials.parent), "--in-flight", "x"],
                          cwd=repo, capture_output=True, text=True, timeout=60)  # fmt: skip

@@ -403,8 +403,8 @@ def checkpoint(paths: tuple[Path, ...]) -> None:
     are copied or committed, so that the run continues on a machine its checkpoints/ never
     reached (`ehcama train --resume DIR`, or the same experiment command again), with its replay
     refilled: not an exact resume, and train.log and eval.json say so. PATHS are run directories,
-    or experiment or trial directories (each unfinished trial with a checkpoint; the others are
-    named and skipped). Safe while the runs train.
+    or experiment or trial directories (each unfinished trial with a checkpoint; the finished
+    trials are counted, the other trials with a run named, and skipped). Safe while the runs train.
     """
     from ehcama.train import write_portable
 
@@ -415,19 +415,33 @@ def checkpoint(paths: tuple[Path, ...]) -> None:
         elif (path / "run" / "config.json").is_file():
             runs.append((path / "run", True))
         elif (path / "trials").is_dir():
-            runs.extend((trial / "run", False) for trial in sorted((path / "trials").iterdir()) if (trial / "run" / "config.json").is_file())
+            try:
+                trials = sorted((path / "trials").iterdir())
+            except OSError as exc:
+                _fail(f"cannot read {path / 'trials'}: {exc.strerror}")
+            runs.extend((trial / "run", False) for trial in trials if (trial / "run" / "config.json").is_file())
         else:
             _fail(f"{path} is not a run, trial or experiment directory (no config.json, run/config.json or trials/)")
+    failed, finished = [], 0
     for run_dir, named in runs:
+        if not named and (run_dir / "eval.json").is_file():
+            finished += 1  # (counted, not named: most of a grid)
+            continue
         try:
-            written, episodes = write_portable(run_dir)
+            written, episodes, fresh = write_portable(run_dir)
         except ValueError as exc:
             if named:
-                raise
-            click.echo(f"skipped: {exc}")
+                failed.append(str(exc))
+            else:
+                click.echo(f"skipped: {exc}")
             continue
         size = written.stat().st_size / 2**20
-        click.echo(f"wrote {written} ({episodes} episodes, {size:.1f} MiB)")
+        click.echo(f"{'wrote' if fresh else 'kept'} {written} ({episodes} episodes, {size:.1f} MiB)"
+                   + ("" if fresh else ": as far on as checkpoints/last.pt"))  # fmt: skip
+    if finished:
+        click.echo(f"skipped {finished} finished trial{'s' * (finished != 1)}")
+    if failed:
+        _fail(failed[0] + (f" (and {len(failed) - 1} more)" if len(failed) > 1 else ""))
 
 
 @app.command()

@@ -57,8 +57,9 @@ def save_checkpoint(path: Path, payload: dict[str, Any]) -> None:
     atomic_write(path, lambda h: torch.save({"format": CHECKPOINT_FORMAT, **payload}, h))
 
 
-def load_checkpoint(path: Path, map_location: str | torch.device = "cpu") -> dict[str, Any]:
-    """Load a checkpoint with ``weights_only=True``: tensors and plain containers only.
+def load_checkpoint(path: Path, map_location: str | torch.device = "cpu", mmap: bool = False) -> dict[str, Any]:
+    """Load a checkpoint with ``weights_only=True``: tensors and plain containers only
+    (``mmap``: its tensors stay in the file, read when used, as for the replay a caller drops).
 
     Raises:
         ValueError: one line naming the file, when it is missing, truncated, corrupt, carries
@@ -68,7 +69,7 @@ def load_checkpoint(path: Path, map_location: str | torch.device = "cpu") -> dic
     if not path.is_file():
         raise ValueError(f"checkpoint {path} does not exist")
     try:
-        payload = torch.load(path, map_location=map_location, weights_only=True)
+        payload = torch.load(path, map_location=map_location, weights_only=True, mmap=mmap)
     except Exception as exc:  # torch raises UnpicklingError, RuntimeError, EOFError... on bad files
         text = " ".join(str(exc).split())
         detail = text.split("WeightsUnpickler error: ", 1)[-1].split(". ")[0] if text else type(exc).__name__

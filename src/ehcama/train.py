@@ -79,11 +79,12 @@ PORTABLE_FILE = "portable.pt"
 with it (750 MiB for the 50K-timeslot replay at N = 50). Written on demand by ``ehcama checkpoint
 DIR`` (:func:`write_portable`) into the run directory, outside ``checkpoints/``, so that it travels
 with the small files an experiment grid commits and lets a run continue on a machine its
-checkpoints never reached. A resume reads it when it is further on than ``checkpoints/last.pt``
-(or there is none): the run continues with an empty replay, refilled from its own policy as in the
-warm-up, which is not an exact resume; train.log says so and ``eval.json`` lists the episodes at
-which it happened (``replay_refilled_at``). Removed when the run finishes (``policy.pt`` and the
-final ``last.pt`` supersede it)."""
+checkpoints never reached (of the same kind of device: the generators' states are the device's).
+A resume reads it when it is further on than ``checkpoints/last.pt`` (or there is none): the run
+continues with an empty replay, refilled from its own policy, and its updates wait for
+``warmup_timeslots`` new timeslots as at the start; not an exact resume, so train.log says so
+and ``eval.json`` lists the episodes at which it happened (``replay_refilled_at``). Removed when
+the run finishes (``policy.pt`` and the final ``last.pt`` supersede it)."""
 
 
 EVAL_SEED_OFFSET = 1_000_003
@@ -213,6 +214,8 @@ class Trainer:
         self._next_ckpt = float(cfg.checkpoint_every or math.inf)
         self._wall_offset = 0.0
         self._refills: list[int] = []  # episodes at which a resume continued with an empty replay
+        self._refill_until = 0  # ...and the timeslot its updates wait for (a warm-up again)
+        self._resume_point = self.checkpoint_path  # what a resume continues from (train.log says it)
         self._start = time.perf_counter()
 
     # ------------------------------------------------------------------ one update
@@ -304,7 +307,7 @@ class Trainer:
                 self.rollout.clear()
             return done, info
         self.buffer.add(action, reward, self._obs, self._hidden, done, info.get("final_obs"), new_hidden if ended else None)
-        if self.timeslots >= cfg.warmup_timeslots and len(self.buffer) >= cfg.batch_size:
+        if self.timeslots >= max(cfg.warmup_timeslots, self._refill_until) and len(self.buffer) >= cfg.batch_size:
             self.update_debt += cfg.updates_per_timeslot * cfg.num_envs
             while self.update_debt >= 1.0:
                 self.update()
@@ -342,7 +345,7 @@ class Trainer:
                 "episodes": self.episodes, "timeslots": self.timeslots, "updates": self.updates,
                 "update_debt": self.update_debt, "last_eval": self._last_eval,
                 "next_eval": self._next_eval, "next_checkpoint": self._next_ckpt, "wall": self._wall(),
-                "replay_refilled_at": list(self._refills),
+                "replay_refilled_at": list(self._refills), "refill_until": self._refill_until,
             },  # fmt: skip
             "last_stats": dict(self.last_stats),
             "rng": {"act": self.act_gen.get_state(), "sample": self.sample_gen.get_state(), "torch": torch.get_rng_state()},
@@ -366,7 +369,8 @@ class Trainer:
             self.episodes, self.timeslots, self.updates = int(c["episodes"]), int(c["timeslots"]), int(c["updates"])
             self.update_debt, self._last_eval = float(c["update_debt"]), int(c["last_eval"])
             self._next_eval, self._next_ckpt, self._wall_offset = float(c["next_eval"]), float(c["next_checkpoint"]), float(c["wall"])
-            self._refills = [int(e) for e in c.get("replay_refilled_at", ())]  # (absent before portable.pt)
+            self._refills = [int(e) for e in c.get("replay_refilled_at", ())]  # (both absent before portable.pt)
+            self._refill_until = int(c.get("refill_until", 0))
             self._stats = {k: float(v) for k, v in payload["last_stats"].items()}
             self.act_gen.set_state(payload["rng"]["act"].cpu())
             self.sample_gen.set_state(payload["rng"]["sample"].cpu())
@@ -379,12 +383,14 @@ class Trainer:
             elif payload["buffer"] is not None:
                 assert self.buffer is not None
                 self.buffer.load_state_dict(payload["buffer"])
-            else:  # the replay was left out of the checkpoint: refill it (warm-up again)
-                log.warning("checkpoint holds no replay: continuing with an empty replay (not an exact resume)")
+            elif self.episodes < self.cfg.episodes:  # the replay was left out: refill it, a warm-up again
+                log.warning("checkpoint holds no replay: continuing with an empty replay, updates again after "
+                            "%d new timeslots (not an exact resume)", self.cfg.warmup_timeslots)  # fmt: skip
                 assert self.buffer is not None
                 self.buffer.start(self._obs, self._hidden)
                 self.update_debt = 0.0
                 self._refills.append(self.episodes)
+                self._refill_until = self.timeslots + self.cfg.warmup_timeslots
         except (KeyError, TypeError, RuntimeError) as exc:
             first = str(exc).strip().splitlines()[0] if str(exc).strip() else type(exc).__name__
             raise ValueError(f"{source} does not match this run ({type(exc).__name__}: {first})") from None
@@ -396,6 +402,7 @@ class Trainer:
                 raise NonFiniteError(f"parameter {name!r} is not finite at update {self.updates}; last good checkpoint kept")
         try:
             save_checkpoint(self.checkpoint_path, self.state_dict())
+            self._resume_point = self.checkpoint_path
         except OSError as exc:
             raise ValueError(
                 f"cannot write the checkpoint {self.checkpoint_path}: {exc.strerror}; the last good one is intact, "
@@ -407,7 +414,7 @@ class Trainer:
 
     # ------------------------------------------------------------------ the run directory
     def _prepare_dir(self, resume: bool) -> bool:
-        """Create (or, resuming, check) the run directory; True when a checkpoint is resumed."""
+        """Create (or, resuming, check) the run directory; returns ``resume``."""
         config_path = self.run_dir / "config.json"
         if resume and not config_path.is_file():
             raise ValueError(f"{self.run_dir} is not a run directory (no config.json)")
@@ -446,15 +453,29 @@ class Trainer:
 
     def _resume_payload(self) -> tuple[dict[str, Any], Path] | None:
         """The checkpoint a resume continues from: ``checkpoints/last.pt``, or ``portable.pt``
-        when that is further on (brought from the machine that trained further) or the only one;
-        None when there is neither (killed before the first checkpoint: start over)."""
-        found = []
+        when that is further on (brought from the machine that trained further) or the only
+        readable one (the other is named in a warning); None when there is neither (killed
+        before the first checkpoint: start over).
+
+        Raises:
+            ValueError: the one line of :func:`~ehcama.io.load_checkpoint`, when no file is readable.
+        """
+        found, bad = [], []
         for path in (self.checkpoint_path, self.run_dir / PORTABLE_FILE):
-            if path.is_file():
+            if not path.is_file():
+                continue
+            try:
                 payload = load_checkpoint(path, map_location=self.device)
-                found.append((int(payload.get("counters", {}).get("episodes", -1)), len(found), payload, path))
+            except ValueError as exc:
+                bad.append(exc)
+                continue
+            found.append((_episodes_of(payload), len(found), payload, path))
         if not found:
+            if bad:
+                raise bad[0]
             return None
+        for exc in bad:
+            log.warning("%s; resuming from the other checkpoint", exc)
         _, _, payload, path = max(found, key=lambda f: (f[0], -f[1]))  # a tie: last.pt, the exact one
         return payload, path
 
@@ -508,6 +529,7 @@ class Trainer:
             payload, path = source
             self.load_state_dict(payload, path)
             del payload, source  # (the replay it held is in self.buffer now)
+            self._resume_point = path
             self._truncate_logs()
             log.info("resumed %s at %d episodes from %s, device %s, on %s", cfg.method, self.episodes,
                      self._in_run(path), self.device, where)
@@ -550,7 +572,7 @@ class Trainer:
             writer.flush()
             writer.close()
             if not (self.run_dir / "eval.json").exists() and self.episodes < cfg.episodes:
-                log.info("stopped at %d episodes; the last checkpoint is %s", self.episodes, self._in_run(self.checkpoint_path))
+                log.info("stopped at %d episodes; the last checkpoint is %s", self.episodes, self._in_run(self._resume_point))
         wall = self._wall()
         log.info("trained %d episodes, %d timeslots, %d updates in %.1f s", self.episodes, self.timeslots, self.updates, wall)
         result = self.finish(eval_csv, wall)
@@ -625,32 +647,56 @@ def train(cfg: TrainConfig, run_dir: Path, progress: bool = True, threads: int |
     return Trainer(cfg, run_dir, progress=progress, threads=threads).train()
 
 
-def write_portable(run_dir: Path) -> tuple[Path, int]:
+def _episodes_of(payload: dict[str, Any]) -> int:
+    """The training episodes a checkpoint is at; -1 when it has no counters."""
+    try:
+        return int(payload["counters"]["episodes"])
+    except (KeyError, TypeError, ValueError):
+        return -1
+
+
+def write_portable(run_dir: Path) -> tuple[Path, int, bool]:
     """Write ``PORTABLE_FILE`` of an unfinished run from its ``checkpoints/last.pt``: the same
-    state without the replay, atomically; returns the file and its episodes. Safe while the run
-    trains (its checkpoints are replaced atomically, and this file is only read at a resume).
+    state without the replay, atomically. Returns the file, its episodes and whether it was
+    written: a ``portable.pt`` as far on as ``last.pt`` is kept (one brought from a machine that
+    trained further, on which this run resumed and has not checkpointed since). Safe while the
+    run trains (its checkpoints are replaced atomically, and this file is only read at a resume).
 
     Raises:
-        ValueError: one line, when ``run_dir`` is not a run, has finished, or has no checkpoint.
+        ValueError: one line, when ``run_dir`` is not a run, has finished (also while this was
+            written), has no checkpoint, or a file cannot be read or written.
     """
     from ehcama.agent import read_run_config
 
     run_dir = Path(run_dir)
-    read_run_config(run_dir)  # a run directory, or a one-line error
-    if (run_dir / "eval.json").is_file():
-        raise ValueError(f"{run_dir} has finished: its policy.pt and checkpoints/last.pt are what it leaves")
-    last = run_dir / "checkpoints" / "last.pt"
-    if not last.is_file():
-        raise ValueError(f"{run_dir} has no checkpoint yet (checkpoints/last.pt): nothing to write")
-    payload = load_checkpoint(last)
-    payload.pop("format", None)  # (save_checkpoint writes it again)
-    payload["buffer"] = None
-    path = run_dir / PORTABLE_FILE
+    finished = ValueError(f"{run_dir} has finished: its policy.pt and checkpoints/last.pt are what it leaves")
+    path, last = run_dir / PORTABLE_FILE, run_dir / "checkpoints" / "last.pt"
     try:
+        read_run_config(run_dir)  # a run directory, or a one-line error
+        if (run_dir / "eval.json").is_file():
+            raise finished
+        if not last.is_file():
+            raise ValueError(f"{run_dir} has no checkpoint yet (checkpoints/last.pt): nothing to write")
+        payload = load_checkpoint(last, mmap=True)  # the replay stays in the file: never read
+        episodes = _episodes_of(payload)
+        if episodes < 0:
+            raise ValueError(f"{last} has no counters: not a checkpoint of a run")
+        if path.is_file():
+            try:
+                kept = _episodes_of(load_checkpoint(path))
+            except ValueError:
+                kept = -1  # unreadable: replaced
+            if kept >= episodes:
+                return path, kept, False
+        payload.pop("format", None)  # (save_checkpoint writes it again)
+        payload["buffer"] = None
         save_checkpoint(path, payload)
+        if (run_dir / "eval.json").is_file():  # finished meanwhile, and deleted its portable.pt: not brought back
+            path.unlink(missing_ok=True)
+            raise finished
     except OSError as exc:
-        raise ValueError(f"cannot write {path}: {exc.strerror}") from None
-    return path, int(payload["counters"]["episodes"])
+        raise ValueError(f"cannot write {path}: {exc.strerror or type(exc).__name__}") from None
+    return path, episodes, True
 
 
 def resume(run_dir: Path, progress: bool = True, threads: int | None = None) -> dict[str, Any]:
@@ -666,5 +712,6 @@ def resume(run_dir: Path, progress: bool = True, threads: int | None = None) -> 
             export_policy(run_dir)
         except ValueError as exc:
             log.warning("%s: policy.pt not written: %s", run_dir, exc)
+        (run_dir / PORTABLE_FILE).unlink(missing_ok=True)  # (one written as it finished: superseded)
         return json.loads((run_dir / "eval.json").read_text())
     return Trainer(cfg, run_dir, progress=progress, threads=threads).train(resume=True)
