@@ -172,6 +172,9 @@ def test_a_portable_checkpoint_continues_a_run_on_a_machine_without_its_checkpoi
     with open(moved / "metrics.csv", "a") as handle:
         handle.write("1")
     before = rows(moved / "metrics.csv")[:-1]
+    # it evaluates there as the run's last checkpoint does here
+    evaluations = [run_cli(capsys, "evaluate", str(where), "--episodes", "2", "--json") for where in (run, moved)]
+    assert evaluations[0][0] == 0 and evaluations[0] == evaluations[1], evaluations
     caplog.clear()
     result = Trainer(cfg, moved, progress=False).train(resume=True)
     assert result["train_episodes"] == 16 and result["replay_refilled_at"] == [8]

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import logging
 from pathlib import Path
 from typing import Any
 
@@ -16,6 +17,8 @@ from ehcama.envs.obs import ReconObs
 from ehcama.envs.recon import ReconEnv
 from ehcama.io import load_checkpoint, save_checkpoint
 from ehcama.nn import Actor
+
+log = logging.getLogger(__name__)
 
 
 class AgentController:
@@ -107,6 +110,52 @@ are not, such as an experiment grid's committed trials, so that a policy outlive
 that trained it."""
 
 
+PORTABLE_FILE = "portable.pt"
+"""An unfinished run's last checkpoint without its replay: a few MiB at d = 64, against hundreds
+with it (750 MiB for the 50K-timeslot replay at N = 50). Written on demand by ``ehcama checkpoint
+DIR`` (:func:`write_portable`) into the run directory, outside ``checkpoints/``, so that it travels
+with the small files an experiment grid commits and lets a run continue on a machine its
+checkpoints never reached (of the same kind of device: the generators' states are the device's).
+A resume reads it when it is further on than ``checkpoints/last.pt`` (or there is none): the run
+continues with an empty replay, refilled from its own policy, and its updates wait for
+``warmup_timeslots`` new timeslots as at the start; not an exact resume, so train.log says so
+and ``eval.json`` lists the episodes at which it happened (``replay_refilled_at``). Removed when
+the run finishes (``policy.pt`` and the final ``last.pt`` supersede it)."""
+
+
+def checkpoint_episodes(payload: dict[str, Any]) -> int:
+    """The training episodes a checkpoint's payload is at; -1 when it has no counters."""
+    try:
+        return int(payload["counters"]["episodes"])
+    except (KeyError, TypeError, ValueError):
+        return -1
+
+
+def latest_checkpoint(run_dir: Path) -> Path | None:
+    """The checkpoint with a run's newest state: ``checkpoints/last.pt``, or ``PORTABLE_FILE``
+    when that is further on (brought from a machine that trained further) or the only readable
+    one (the other is named in a warning; ``last.pt`` on a tie: the exact one); None when there
+    is neither. Their replays are not read (``mmap``)."""
+    run_dir = Path(run_dir)
+    found, bad = [], []
+    for rank, path in enumerate((run_dir / "checkpoints" / "last.pt", run_dir / PORTABLE_FILE)):
+        if not path.is_file():
+            continue
+        try:
+            episodes = checkpoint_episodes(load_checkpoint(path, mmap=True))
+        except ValueError as exc:
+            bad.append(exc)
+            episodes = -2  # (chosen only when neither is readable: its loader then says why)
+        found.append((episodes, -rank, path))
+    if not found:
+        return None
+    best = max(found)
+    if best[0] > -2:
+        for exc in bad:
+            log.warning("%s; using %s instead", exc, best[2].name)
+    return best[2]
+
+
 def save_policy(run_dir: Path, cfg: TrainConfig, actor: Actor, episodes: int) -> None:
     """Write ``policy.pt`` (atomically; loaded with ``weights_only=True`` like a checkpoint)."""
     path = Path(run_dir) / POLICY_FILE
@@ -129,19 +178,26 @@ def finished_episodes(run_dir: Path) -> int | None:
 
 
 def _checkpoint_actor(run_dir: Path, device: str | torch.device, finished: int | None) -> tuple[TrainConfig, Actor, int]:
-    """The actor of the last checkpoint; a finished run's checkpoint must be its final one."""
-    cfg, learner, payload = load_learner(run_dir, device=device)
-    episodes = int(payload["counters"]["episodes"])
+    """The actor of the latest checkpoint (:func:`latest_checkpoint`); a finished run's
+    checkpoint must be its final one."""
+    path = latest_checkpoint(run_dir)
+    if path is None:
+        raise NoTrainedPolicy(f"{run_dir} holds no trained policy: checkpoints/last.pt does not exist, nor {PORTABLE_FILE} or {POLICY_FILE}")
+    cfg = read_run_config(run_dir)
+    learner = build_learner(cfg).to(device)
+    name = path.relative_to(run_dir).as_posix()
+    payload = _load_into(learner, "learner", run_dir, path, f"checkpoint {name}", cfg, device)
+    episodes = checkpoint_episodes(payload)
     if finished is not None and episodes != finished:
-        raise ValueError(f"{run_dir}: checkpoints/last.pt is at {episodes} episodes but the run finished at {finished} "
+        raise ValueError(f"{run_dir}: {name} is at {episodes} episodes but the run finished at {finished} "
                          "(a checkpoint of another attempt): delete checkpoints/")  # fmt: skip
-    return cfg, learner.actor, episodes
+    return cfg, learner.eval().actor, episodes
 
 
 def has_policy(run_dir: Path) -> bool:
-    """Whether a run directory holds a trained policy to load: ``policy.pt``, or the last
-    checkpoint (what :func:`load_actor` reads, and ``policy.pt`` is written from)."""
-    return (Path(run_dir) / POLICY_FILE).is_file() or (Path(run_dir) / "checkpoints" / "last.pt").is_file()
+    """Whether a run directory holds a trained policy to load: ``policy.pt``, or a checkpoint
+    (what :func:`load_actor` reads, and ``policy.pt`` is written from)."""
+    return (Path(run_dir) / POLICY_FILE).is_file() or latest_checkpoint(run_dir) is not None
 
 
 def export_policy(run_dir: Path) -> bool:

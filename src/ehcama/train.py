@@ -40,7 +40,13 @@ import torch
 from tqdm.auto import tqdm
 
 from ehcama import __version__
-from ehcama.agent import AgentController, export_policy, save_policy
+from ehcama.agent import (
+    PORTABLE_FILE,
+    AgentController,
+    export_policy,
+    latest_checkpoint,
+    save_policy,
+)
 from ehcama.algos import LEARNERS, Learner, build_learner, get_method
 from ehcama.buffer import GraphReplayBuffer, ReplayBatch
 from ehcama.config import TrainConfig, check_trainable
@@ -72,19 +78,6 @@ def use_threads(threads: int) -> None:
     threads are faster on a machine with cores to spare; a run then reproduces only up to
     rounding."""
     torch.set_num_threads(threads if threads > 0 else 1)
-
-
-PORTABLE_FILE = "portable.pt"
-"""An unfinished run's last checkpoint without its replay: a few MiB at d = 64, against hundreds
-with it (750 MiB for the 50K-timeslot replay at N = 50). Written on demand by ``ehcama checkpoint
-DIR`` (:func:`write_portable`) into the run directory, outside ``checkpoints/``, so that it travels
-with the small files an experiment grid commits and lets a run continue on a machine its
-checkpoints never reached (of the same kind of device: the generators' states are the device's).
-A resume reads it when it is further on than ``checkpoints/last.pt`` (or there is none): the run
-continues with an empty replay, refilled from its own policy, and its updates wait for
-``warmup_timeslots`` new timeslots as at the start; not an exact resume, so train.log says so
-and ``eval.json`` lists the episodes at which it happened (``replay_refilled_at``). Removed when
-the run finishes (``policy.pt`` and the final ``last.pt`` supersede it)."""
 
 
 EVAL_SEED_OFFSET = 1_000_003
@@ -452,32 +445,16 @@ class Trainer:
         return resume
 
     def _resume_payload(self) -> tuple[dict[str, Any], Path] | None:
-        """The checkpoint a resume continues from: ``checkpoints/last.pt``, or ``portable.pt``
-        when that is further on (brought from the machine that trained further) or the only
-        readable one (the other is named in a warning); None when there is neither (killed
-        before the first checkpoint: start over).
+        """The checkpoint a resume continues from (:func:`~ehcama.agent.latest_checkpoint`:
+        ``checkpoints/last.pt``, or ``portable.pt`` when that is further on or the only readable
+        one) and its payload; None when there is neither (killed before the first checkpoint:
+        start over).
 
         Raises:
-            ValueError: the one line of :func:`~ehcama.io.load_checkpoint`, when no file is readable.
+            ValueError: the one line of :func:`~ehcama.io.load_checkpoint`, when it is unreadable.
         """
-        found, bad = [], []
-        for path in (self.checkpoint_path, self.run_dir / PORTABLE_FILE):
-            if not path.is_file():
-                continue
-            try:
-                payload = load_checkpoint(path, map_location=self.device)
-            except ValueError as exc:
-                bad.append(exc)
-                continue
-            found.append((_episodes_of(payload), len(found), payload, path))
-        if not found:
-            if bad:
-                raise bad[0]
-            return None
-        for exc in bad:
-            log.warning("%s; resuming from the other checkpoint", exc)
-        _, _, payload, path = max(found, key=lambda f: (f[0], -f[1]))  # a tie: last.pt, the exact one
-        return payload, path
+        path = latest_checkpoint(self.run_dir)
+        return None if path is None else (load_checkpoint(path, map_location=self.device), path)
 
     def _checkpoint_bytes(self) -> int:
         params = sum(p.numel() * p.element_size() for p in self.learner.parameters())
@@ -647,14 +624,6 @@ def train(cfg: TrainConfig, run_dir: Path, progress: bool = True, threads: int |
     return Trainer(cfg, run_dir, progress=progress, threads=threads).train()
 
 
-def _episodes_of(payload: dict[str, Any]) -> int:
-    """The training episodes a checkpoint is at; -1 when it has no counters."""
-    try:
-        return int(payload["counters"]["episodes"])
-    except (KeyError, TypeError, ValueError):
-        return -1
-
-
 def write_portable(run_dir: Path) -> tuple[Path, int, bool]:
     """Write ``PORTABLE_FILE`` of an unfinished run from its ``checkpoints/last.pt``: the same
     state without the replay, atomically. Returns the file, its episodes and whether it was
@@ -666,7 +635,7 @@ def write_portable(run_dir: Path) -> tuple[Path, int, bool]:
         ValueError: one line, when ``run_dir`` is not a run, has finished (also while this was
             written), has no checkpoint, or a file cannot be read or written.
     """
-    from ehcama.agent import read_run_config
+    from ehcama.agent import checkpoint_episodes, read_run_config
 
     run_dir = Path(run_dir)
     finished = ValueError(f"{run_dir} has finished: its policy.pt and checkpoints/last.pt are what it leaves")
@@ -678,12 +647,12 @@ def write_portable(run_dir: Path) -> tuple[Path, int, bool]:
         if not last.is_file():
             raise ValueError(f"{run_dir} has no checkpoint yet (checkpoints/last.pt): nothing to write")
         payload = load_checkpoint(last, mmap=True)  # the replay stays in the file: never read
-        episodes = _episodes_of(payload)
+        episodes = checkpoint_episodes(payload)
         if episodes < 0:
             raise ValueError(f"{last} has no counters: not a checkpoint of a run")
         if path.is_file():
             try:
-                kept = _episodes_of(load_checkpoint(path))
+                kept = checkpoint_episodes(load_checkpoint(path))
             except ValueError:
                 kept = -1  # unreadable: replaced
             if kept >= episodes:
