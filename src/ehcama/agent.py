@@ -113,7 +113,7 @@ that trained it."""
 PORTABLE_FILE = "portable.pt"
 """An unfinished run's last checkpoint without its replay: a few MiB at d = 64, against hundreds
 with it (750 MiB for the 50K-timeslot replay at N = 50). Written on demand by ``ehcama checkpoint
-DIR`` (:func:`write_portable`) into the run directory, outside ``checkpoints/``, so that it travels
+DIR`` (:func:`ehcama.train.write_portable`) into the run directory, outside ``checkpoints/``, so that it travels
 with the small files an experiment grid commits and lets a run continue on a machine its
 checkpoints never reached (of the same kind of device: the generators' states are the device's).
 A resume reads it when it is further on than ``checkpoints/last.pt`` (or there is none): the run
