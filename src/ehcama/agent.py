@@ -75,11 +75,12 @@ def read_run_config(run_dir: Path) -> TrainConfig:
     return TrainConfig.from_dict(data["config"])
 
 
-def load_learner(run_dir: Path, checkpoint: str = "last.pt", device: str | torch.device = "cpu") -> tuple[TrainConfig, Learner, dict[str, Any]]:
-    """Config, learner with its trained weights, and the raw checkpoint of a run directory."""
+def load_learner(run_dir: Path, checkpoint: str = "checkpoints/last.pt", device: str | torch.device = "cpu") -> tuple[TrainConfig, Learner, dict[str, Any]]:
+    """Config, learner with its trained weights, and the raw checkpoint (``checkpoint``: its path
+    in the run directory) of a run directory."""
     cfg = read_run_config(run_dir)
     learner = build_learner(cfg).to(device)
-    payload = _load_into(learner, "learner", run_dir, Path(run_dir) / "checkpoints" / checkpoint, f"checkpoint {checkpoint}", cfg, device)
+    payload = _load_into(learner, "learner", run_dir, Path(run_dir) / checkpoint, f"checkpoint {checkpoint}", cfg, device)
     learner.eval()
     return cfg, learner, payload
 
@@ -183,15 +184,13 @@ def _checkpoint_actor(run_dir: Path, device: str | torch.device, finished: int |
     path = latest_checkpoint(run_dir)
     if path is None:
         raise NoTrainedPolicy(f"{run_dir} holds no trained policy: checkpoints/last.pt does not exist, nor {PORTABLE_FILE} or {POLICY_FILE}")
-    cfg = read_run_config(run_dir)
-    learner = build_learner(cfg).to(device)
     name = path.relative_to(run_dir).as_posix()
-    payload = _load_into(learner, "learner", run_dir, path, f"checkpoint {name}", cfg, device)
+    cfg, learner, payload = load_learner(run_dir, name, device)
     episodes = checkpoint_episodes(payload)
     if finished is not None and episodes != finished:
         raise ValueError(f"{run_dir}: {name} is at {episodes} episodes but the run finished at {finished} "
                          "(a checkpoint of another attempt): delete checkpoints/")  # fmt: skip
-    return cfg, learner.eval().actor, episodes
+    return cfg, learner.actor, episodes
 
 
 def has_policy(run_dir: Path) -> bool:
