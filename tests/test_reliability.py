@@ -94,6 +94,48 @@ def test_a_run_records_the_machine_it_started_on(reference_run):
     assert 1 <= machine["usable_cpus"] <= machine["logical_cpus"]
 
 
+_AARCH64_CPUINFO = """processor\t: 0
+BogoMIPS\t: 243.75
+Features\t: fp asimd evtstrm aes pmull sha1 sha2 crc32 atomics
+CPU implementer\t: 0x41
+CPU architecture: 8
+CPU variant\t: 0x3
+CPU part\t: 0xd0c
+CPU revision\t: 1
+
+processor\t: 1
+CPU implementer\t: 0x41
+CPU part\t: 0xd0c
+"""
+
+
+def test_the_processor_is_named_on_x86_aarch64_and_macos(monkeypatch):
+    from ehcama import machine
+
+    x86 = "processor\t: 0\nvendor_id\t: GenuineIntel\nmodel name\t: Intel(R) Xeon(R) Processor\n\nprocessor\t: 1\nmodel name\t: other\n"
+    assert machine.cpu_model_from_cpuinfo(x86) == "Intel(R) Xeon(R) Processor"
+    # aarch64 has no model name: the names come from lscpu, else the numbers are kept
+    lscpu = "Architecture:          aarch64\nVendor ID:             ARM\nModel name:            Neoverse-N1\nModel:                 1\n"
+    assert machine.cpu_model_from_cpuinfo(_AARCH64_CPUINFO, lscpu=lscpu) == "ARM Neoverse-N1"
+    assert machine.cpu_model_from_cpuinfo(_AARCH64_CPUINFO, lscpu=None) == "implementer 0x41 part 0xd0c"
+    assert machine.cpu_model_from_cpuinfo(_AARCH64_CPUINFO, lscpu="Model name: -\n") == "implementer 0x41 part 0xd0c"
+    assert machine.cpu_model_from_cpuinfo("") is None
+    # macOS asks sysctl; where nothing answers, the platform's words, never an empty name
+    monkeypatch.setattr(machine.platform, "system", lambda: "Darwin")
+    monkeypatch.setattr(machine, "_run", lambda argv: "Apple M2 Pro\n" if argv[0] == "sysctl" else None)
+    machine.cpu_model.cache_clear()
+    try:
+        assert machine.cpu_model() == "Apple M2 Pro"
+        monkeypatch.setattr(machine, "_run", lambda argv: None)
+        monkeypatch.setattr(machine.platform, "processor", lambda: "arm")
+        machine.cpu_model.cache_clear()
+        assert machine.cpu_model() == "arm"
+    finally:
+        monkeypatch.undo()
+        machine.cpu_model.cache_clear()
+    assert machine.cpu_model() == cpu_model()
+
+
 def test_resume_in_process_from_every_checkpoint_is_exact(tmp_path, interrupt_after_checkpoint):
     cfg = replace(preset("smoke"), device="cpu", episodes=16, checkpoint_every=4, eval_every=8, final_eval_episodes=4)
     full = tmp_path / "full"

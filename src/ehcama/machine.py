@@ -14,25 +14,88 @@ never the numbers.
 
 from __future__ import annotations
 
+import functools
 import os
 import platform
+import subprocess
 from typing import Any
 
 import torch
 
 
-def cpu_model() -> str:
-    """The processor's marketing name (``model name`` of ``/proc/cpuinfo`` on Linux), else
-    what :func:`platform.processor` says, else ``"unknown"``."""
+def _run(argv: list[str]) -> str | None:
+    """What a short system command prints (in the C locale), else None."""
     try:
-        with open("/proc/cpuinfo", encoding="utf-8", errors="replace") as handle:
-            for line in handle:
-                key, _, value = line.partition(":")
-                if key.strip() == "model name" and value.strip():
-                    return value.strip()
-    except OSError:
-        pass
-    return platform.processor() or platform.machine() or "unknown"
+        done = subprocess.run(argv, capture_output=True, text=True, timeout=5, check=False, env={**os.environ, "LC_ALL": "C"})
+    except (OSError, subprocess.SubprocessError):
+        return None
+    return done.stdout if done.returncode == 0 else None
+
+
+def cpu_model_from_cpuinfo(text: str, lscpu: str | None = None) -> str | None:
+    """The processor's name from the text of a Linux ``/proc/cpuinfo``: its ``model name`` (x86
+    and most others). An aarch64 kernel writes there only the core's ``CPU implementer`` and
+    ``CPU part`` numbers; their names (``ARM Neoverse-N1``) come from ``lscpu``, the text that
+    util-linux's ``lscpu`` prints (its ``Vendor ID`` and ``Model name``: util-linux keeps the
+    table of Arm part numbers, so this module does not copy it), else the numbers themselves
+    (``implementer 0x41 part 0xd0c``). None where neither is there."""
+    fields: dict[str, str] = {}
+    for line in text.splitlines():
+        key, sep, value = line.partition(":")
+        key, value = key.strip(), value.strip()
+        if sep and value and key not in fields:  # the first processor's entry
+            fields[key] = value
+    if fields.get("model name"):
+        return fields["model name"]
+    if "CPU part" not in fields:
+        return fields.get("Hardware") or fields.get("cpu model") or None
+    named: dict[str, str] = {}
+    for line in (lscpu or "").splitlines():
+        key, sep, value = line.partition(":")
+        if sep and value.strip() and value.strip() != "-" and key.strip() not in named:
+            named[key.strip()] = value.strip()
+    if named.get("Model name"):
+        return " ".join(filter(None, [named.get("Vendor ID"), named["Model name"]]))
+    return f"implementer {fields.get('CPU implementer', '?')} part {fields['CPU part']}"
+
+
+def _sysctl_brand() -> str | None:
+    """macOS's name of its processor (``Apple M2``, ``Intel(R) Core(TM) i7-...``), else None."""
+    return (_run(["sysctl", "-n", "machdep.cpu.brand_string"]) or "").strip() or None
+
+
+def _windows_brand() -> str | None:
+    """Windows's name of its processor (the registry's ``ProcessorNameString``), else None."""
+    try:
+        import winreg  # only on Windows
+
+        with winreg.OpenKey(winreg.HKEY_LOCAL_MACHINE, r"HARDWARE\DESCRIPTION\System\CentralProcessor\0") as key:
+            return str(winreg.QueryValueEx(key, "ProcessorNameString")[0]).strip() or None
+    except (ImportError, OSError):
+        return None
+
+
+@functools.cache  # one processor per process; lscpu and sysctl are subprocesses
+def cpu_model() -> str:
+    """The processor's marketing name: on Linux from ``/proc/cpuinfo``
+    (:func:`cpu_model_from_cpuinfo`), on macOS from ``sysctl``, on Windows from the registry;
+    else what :func:`platform.processor` or :func:`platform.machine` says; else ``"unknown"``."""
+    name = None
+    system = platform.system()
+    if system == "Darwin":
+        name = _sysctl_brand()
+    elif system == "Windows":
+        name = _windows_brand()
+    else:
+        try:
+            with open("/proc/cpuinfo", encoding="utf-8", errors="replace") as handle:
+                text = handle.read()
+        except OSError:
+            text = ""
+        name = cpu_model_from_cpuinfo(text)
+        if name and name.startswith("implementer "):  # aarch64: lscpu knows the names
+            name = cpu_model_from_cpuinfo(text, lscpu=_run(["lscpu"]))
+    return name or platform.processor() or platform.machine() or "unknown"
 
 
 def _chosen(path: str) -> str | None:
