@@ -21,7 +21,7 @@ from ehcama.algos import METHODS
 from ehcama.cli import main
 from ehcama.config import preset
 from ehcama.errors import NonFiniteError
-from ehcama.io import CHECKPOINT_FORMAT, load_checkpoint
+from ehcama.io import CHECKPOINT_FORMAT, load_checkpoint, save_checkpoint
 from ehcama.machine import cpu_model
 from ehcama.train import Trainer
 
@@ -227,6 +227,40 @@ def test_a_portable_checkpoint_continues_a_run_on_a_machine_without_its_checkpoi
     assert after[: len(before)] == before and all(None not in r.values() for r in after)  # the cut row dropped
     episodes = [int(r["episode"]) for r in after]
     assert episodes == sorted(set(episodes)) and episodes[-1] == 16
+
+
+def test_a_checkpoint_of_the_other_kind_of_device_continues_with_generators_seeded_from_it(tmp_path, capsys, caplog, interrupt_after_checkpoint):
+    # A run moved between a CPU and a CUDA machine: its generators' states do not fit the other
+    # device's generators. Simulated here on the CPU with the states CUDA writes (a Philox seed
+    # and offset, 16 bytes), as the run's checkpoint would hold them after training on a GPU.
+    cfg = replace(preset("smoke"), device="cpu", episodes=12, checkpoint_every=4, eval_every=4, final_eval_episodes=2)
+    run = tmp_path / "run"
+    interrupt_after_checkpoint(cfg, run, 2)
+    last = run / "checkpoints" / "last.pt"
+    payload = load_checkpoint(last)
+    assert payload["rng"]["device"] == "cpu" and payload["rng"]["act"].numel() == torch.Generator().get_state().numel()
+    payload["rng"].update(device="cuda", act=torch.arange(16, dtype=torch.uint8), sample=torch.arange(16, 32, dtype=torch.uint8))
+    save_checkpoint(last, payload)
+    copies = [tmp_path / "a", tmp_path / "b"]
+    for copy in copies:
+        shutil.copytree(run, copy)
+    caplog.clear()
+    results = [Trainer(cfg, copy, progress=False).train(resume=True) for copy in copies]
+    assert all(r["train_episodes"] == 12 and r["device_changed_at"] == [8] for r in results)
+    assert json.loads((copies[0] / "eval.json").read_text())["device_changed_at"] == [8]
+    assert "checkpoint written on cuda, resumed on cpu" in caplog.text and "not an exact resume" in caplog.text
+    # the same checkpoint continues the same way on a given device
+    assert results[0]["results"] == results[1]["results"]
+    assert [{k: v for k, v in r.items() if k != "wall"} for r in rows(copies[0] / "metrics.csv")] == [
+        {k: v for k, v in r.items() if k != "wall"} for r in rows(copies[1] / "metrics.csv")
+    ]
+    # states that fit no device are refused in one line, and nothing is changed
+    payload["rng"]["act"] = torch.zeros(7, dtype=torch.uint8)
+    save_checkpoint(last, payload)
+    before = last.read_bytes()
+    code, out, err = run_cli(capsys, "train", "--resume", str(run))
+    assert code == 2 and err.startswith("ehcama: error: ") and err.count("\n") == 1, err
+    assert "does not match this run" in err and "fit no device" in err and last.read_bytes() == before
 
 
 def test_a_resume_takes_the_checkpoint_that_is_further_on(tmp_path, capsys, caplog, interrupt_after_checkpoint):

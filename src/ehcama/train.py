@@ -25,6 +25,7 @@ rollout, so a run resumes exactly whether or not the horizon is a multiple of ``
 from __future__ import annotations
 
 import csv
+import hashlib
 import io
 import json
 import logging
@@ -81,6 +82,10 @@ def use_threads(threads: int) -> None:
 
 
 EVAL_SEED_OFFSET = 1_000_003
+# The sizes of a torch.Generator's state: a CPU generator's (Mersenne Twister) and a CUDA
+# generator's (Philox seed and offset), which tell on which kind of device a checkpoint was written.
+_CPU_GENERATOR_BYTES = 5056
+_CUDA_GENERATOR_BYTES = 16
 """Evaluation environments use ``seed + EVAL_SEED_OFFSET``: never the training episodes."""
 
 
@@ -208,6 +213,7 @@ class Trainer:
         self._wall_offset = 0.0
         self._refills: list[int] = []  # episodes at which a resume continued with an empty replay
         self._refill_until = 0  # ...and the timeslot its updates wait for (a warm-up again)
+        self._device_moves: list[int] = []  # episodes at which a resume moved to another kind of device
         self._resume_point = self.checkpoint_path  # what a resume continues from (train.log says it)
         self._start = time.perf_counter()
 
@@ -339,9 +345,11 @@ class Trainer:
                 "update_debt": self.update_debt, "last_eval": self._last_eval,
                 "next_eval": self._next_eval, "next_checkpoint": self._next_ckpt, "wall": self._wall(),
                 "replay_refilled_at": list(self._refills), "refill_until": self._refill_until,
+                "device_changed_at": list(self._device_moves),
             },  # fmt: skip
             "last_stats": dict(self.last_stats),
-            "rng": {"act": self.act_gen.get_state(), "sample": self.sample_gen.get_state(), "torch": torch.get_rng_state()},
+            "rng": {"act": self.act_gen.get_state(), "sample": self.sample_gen.get_state(), "torch": torch.get_rng_state(),
+                    "device": self.device.type},
             "env": self.env.state_dict(),
             "hidden": {k: v.clone() for k, v in self._hidden.items()},
             "buffer": self.buffer.state_dict() if self.buffer is not None and self.cfg.checkpoint_replay else None,
@@ -365,9 +373,9 @@ class Trainer:
             self._refills = [int(e) for e in c.get("replay_refilled_at", ())]  # (both absent before portable.pt)
             self._refill_until = int(c.get("refill_until", 0))
             self._stats = {k: float(v) for k, v in payload["last_stats"].items()}
-            self.act_gen.set_state(payload["rng"]["act"].cpu())
-            self.sample_gen.set_state(payload["rng"]["sample"].cpu())
-            torch.set_rng_state(payload["rng"]["torch"].cpu())
+            self._device_moves = [int(e) for e in c.get("device_changed_at", ())]
+            self._restore_generators(payload["rng"])
+            torch.set_rng_state(payload["rng"]["torch"].cpu())  # (torch's global generator is the CPU's)
             self.env.load_state_dict(payload["env"])
             self._obs = self.env.observation
             self._hidden = {k: v.to(self.device) for k, v in payload["hidden"].items()}
@@ -387,6 +395,31 @@ class Trainer:
         except (KeyError, TypeError, RuntimeError) as exc:
             first = str(exc).strip().splitlines()[0] if str(exc).strip() else type(exc).__name__
             raise ValueError(f"{source} does not match this run ({type(exc).__name__}: {first})") from None
+
+    def _restore_generators(self, rng: dict[str, Any]) -> None:
+        """Set the exploration and minibatch generators to a checkpoint's states. A checkpoint
+        written on the other kind of device (a run moved from a laptop's CPU to a CUDA machine,
+        or back) holds states that this device's generator cannot take (the CPU's Mersenne
+        Twister is 5,056 bytes, CUDA's Philox seed and offset 16): both generators are then
+        seeded from a hash of those states, so that the same checkpoint always continues the
+        same way on a given device, and train.log and ``eval.json`` (``device_changed_at``) say
+        that this is not an exact resume (the kernels differ too)."""
+        states = {"act": rng["act"].cpu(), "sample": rng["sample"].cpu()}
+        gens = {"act": self.act_gen, "sample": self.sample_gen}
+        if all(states[k].numel() == gens[k].get_state().numel() for k in gens):
+            for k, gen in gens.items():
+                gen.set_state(states[k])
+            return
+        sizes = {states[k].numel() for k in gens} | {gens[k].get_state().numel() for k in gens}
+        if sizes != {_CPU_GENERATOR_BYTES, _CUDA_GENERATOR_BYTES}:
+            raise RuntimeError(f"generator states of {sorted(s.numel() for s in states.values())} bytes fit no device")
+        digest = hashlib.sha256(b"".join(states[k].numpy().tobytes() for k in sorted(states))).digest()
+        seed = int.from_bytes(digest[:8], "little") >> 1  # (a non-negative int64)
+        self.act_gen.manual_seed(seed)
+        self.sample_gen.manual_seed(seed + 1)
+        self._device_moves.append(self.episodes)
+        log.warning("checkpoint written on %s, resumed on %s: its generators are seeded anew from its states "
+                    "(not an exact resume)", rng.get("device", "the other kind of device"), self.device.type)  # fmt: skip
 
     def checkpoint(self) -> None:
         """Write ``checkpoints/last.pt`` atomically, after checking that every parameter is finite."""
@@ -587,6 +620,7 @@ class Trainer:
         result = {"episodes": cfg.final_eval_episodes, "eval_seed": seed, "uavs": cfg.env.num_uavs,
                   "train_wall_s": round(wall, 1), "train_episodes": self.episodes, "updates": self.updates,
                   **({"replay_refilled_at": list(self._refills)} if self._refills else {}),
+                  **({"device_changed_at": list(self._device_moves)} if self._device_moves else {}),
                   "results": rows}  # fmt: skip
         atomic_write_json(self.run_dir / "eval.json", result)
         (self.run_dir / PORTABLE_FILE).unlink(missing_ok=True)  # superseded by policy.pt and last.pt
