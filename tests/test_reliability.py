@@ -2,7 +2,9 @@
 
 from __future__ import annotations
 
+import contextlib
 import csv
+import io
 import json
 import os
 import shutil
@@ -10,8 +12,10 @@ import signal
 import subprocess
 import sys
 import time
+import types
 from dataclasses import replace
 from pathlib import Path
+from typing import Any
 
 import pytest
 import torch
@@ -109,7 +113,7 @@ CPU part\t: 0xd0c
 """
 
 
-def test_the_processor_is_named_on_x86_aarch64_and_macos(monkeypatch):
+def test_the_processor_is_named_on_x86_aarch64_macos_and_windows(monkeypatch):
     from ehcama import machine
 
     x86 = "processor\t: 0\nvendor_id\t: GenuineIntel\nmodel name\t: Intel(R) Xeon(R) Processor\n\nprocessor\t: 1\nmodel name\t: other\n"
@@ -120,19 +124,38 @@ def test_the_processor_is_named_on_x86_aarch64_and_macos(monkeypatch):
     assert machine.cpu_model_from_cpuinfo(_AARCH64_CPUINFO, lscpu=None) == "implementer 0x41 part 0xd0c"
     assert machine.cpu_model_from_cpuinfo(_AARCH64_CPUINFO, lscpu="Model name: -\n") == "implementer 0x41 part 0xd0c"
     assert machine.cpu_model_from_cpuinfo("") is None
-    # macOS asks sysctl; where nothing answers, the platform's words, never an empty name
-    monkeypatch.setattr(machine.platform, "system", lambda: "Darwin")
-    monkeypatch.setattr(machine, "_run", lambda argv: "Apple M2 Pro\n" if argv[0] == "sysctl" else None)
-    machine.cpu_model.cache_clear()
-    try:
-        assert machine.cpu_model() == "Apple M2 Pro"
-        monkeypatch.setattr(machine, "_run", lambda argv: None)
-        monkeypatch.setattr(machine.platform, "processor", lambda: "arm")
+    big_little = "Vendor ID: ARM\nModel name: Cortex-A55\nBIOS Model name: x\nVendor ID: ARM\nModel name: Cortex-A76\n"
+    assert machine.cpu_model_from_cpuinfo(_AARCH64_CPUINFO, lscpu=big_little) == "ARM Cortex-A55 + Cortex-A76"
+
+    def named(system: str, run: Any, cpuinfo: str = "", processor: str = "") -> str:
+        monkeypatch.setattr(machine.platform, "system", lambda: system)
+        monkeypatch.setattr(machine.platform, "processor", lambda: processor)
+        monkeypatch.setattr(machine, "_run", run)
+        monkeypatch.setattr("builtins.open", lambda *a, **k: io.StringIO(cpuinfo))
         machine.cpu_model.cache_clear()
-        assert machine.cpu_model() == "arm"
-    finally:
-        monkeypatch.undo()
-        machine.cpu_model.cache_clear()
+        try:
+            return machine.cpu_model()
+        finally:
+            monkeypatch.undo()
+            machine.cpu_model.cache_clear()
+
+    # Linux: /proc/cpuinfo; on aarch64 the names come from lscpu, which x86 never needs
+    assert named("Linux", lambda argv: pytest.fail(f"ran {argv}"), cpuinfo=x86) == "Intel(R) Xeon(R) Processor"
+    assert named("Linux", lambda argv: lscpu if argv == ["lscpu"] else None, cpuinfo=_AARCH64_CPUINFO) == "ARM Neoverse-N1"
+    assert named("Linux", lambda argv: None, cpuinfo=_AARCH64_CPUINFO) == "implementer 0x41 part 0xd0c"
+    # macOS asks sysctl; Windows reads the registry; where nothing answers, the platform's words
+    assert named("Darwin", lambda argv: "Apple M2 Pro\n" if argv[0] == "sysctl" else None) == "Apple M2 Pro"
+    assert named("Darwin", lambda argv: None, processor="arm") == "arm"
+    registry = types.SimpleNamespace(HKEY_LOCAL_MACHINE=0, OpenKey=lambda *a: contextlib.nullcontext("key"),
+                                     QueryValueEx=lambda key, name: (" AMD Ryzen 7 7840U \n", 1))  # fmt: skip
+    monkeypatch.setitem(sys.modules, "winreg", registry)
+    assert named("Windows", lambda argv: None, processor="Intel64 Family 6") == "AMD Ryzen 7 7840U"
+
+    def no_key(*args: Any) -> None:
+        raise OSError("no such key")
+
+    monkeypatch.setitem(sys.modules, "winreg", types.SimpleNamespace(HKEY_LOCAL_MACHINE=0, OpenKey=no_key))
+    assert named("Windows", lambda argv: None, processor="Intel64 Family 6") == "Intel64 Family 6"
     assert machine.cpu_model() == cpu_model()
 
 
@@ -249,18 +272,25 @@ def test_a_checkpoint_of_the_other_kind_of_device_continues_with_generators_seed
     assert all(r["train_episodes"] == 12 and r["device_changed_at"] == [8] for r in results)
     assert json.loads((copies[0] / "eval.json").read_text())["device_changed_at"] == [8]
     assert "checkpoint written on cuda, resumed on cpu" in caplog.text and "not an exact resume" in caplog.text
-    # the same checkpoint continues the same way on a given device
-    assert results[0]["results"] == results[1]["results"]
-    assert [{k: v for k, v in r.items() if k != "wall"} for r in rows(copies[0] / "metrics.csv")] == [
-        {k: v for k, v in r.items() if k != "wall"} for r in rows(copies[1] / "metrics.csv")
-    ]
-    # states that fit no device are refused in one line, and nothing is changed
-    payload["rng"]["act"] = torch.zeros(7, dtype=torch.uint8)
-    save_checkpoint(last, payload)
-    before = last.read_bytes()
-    code, out, err = run_cli(capsys, "train", "--resume", str(run))
-    assert code == 2 and err.startswith("ehcama: error: ") and err.count("\n") == 1, err
-    assert "does not match this run" in err and "fit no device" in err and last.read_bytes() == before
+    # the same checkpoint continues the same way on the CPU, and other states another way
+    def training_rows(run_dir: Path) -> list[dict[str, str]]:
+        return [{k: v for k, v in r.items() if k != "wall"} for r in rows(run_dir / "metrics.csv")]
+
+    assert results[0]["results"] == results[1]["results"] and training_rows(copies[0]) == training_rows(copies[1])
+    other = tmp_path / "c"
+    shutil.copytree(run, other)
+    payload["rng"]["sample"] = torch.arange(32, 48, dtype=torch.uint8)
+    save_checkpoint(other / "checkpoints" / "last.pt", payload)
+    Trainer(cfg, other, progress=False).train(resume=True)
+    assert training_rows(other)[:2] == training_rows(copies[0])[:2] and training_rows(other) != training_rows(copies[0])
+    # states that fit no device, or not the device they name, are refused in one line, and nothing is changed
+    for act, device in ((torch.zeros(7, dtype=torch.uint8), "cuda"), (torch.arange(16, dtype=torch.uint8), "cpu")):
+        payload["rng"].update(act=act, sample=act.clone(), device=device)
+        save_checkpoint(last, payload)
+        before = last.read_bytes()
+        code, out, err = run_cli(capsys, "train", "--resume", str(run))
+        assert code == 2 and err.startswith("ehcama: error: ") and err.count("\n") == 1, err
+        assert "does not match this run" in err and "fit neither this cpu nor the other kind" in err and last.read_bytes() == before
 
 
 def test_a_resume_takes_the_checkpoint_that_is_further_on(tmp_path, capsys, caplog, interrupt_after_checkpoint):

@@ -26,7 +26,8 @@ import torch
 def _run(argv: list[str]) -> str | None:
     """What a short system command prints (in the C locale), else None."""
     try:
-        done = subprocess.run(argv, capture_output=True, text=True, timeout=5, check=False, env={**os.environ, "LC_ALL": "C"})
+        done = subprocess.run(argv, capture_output=True, text=True, errors="replace", timeout=5, check=False,
+                              env={**os.environ, "LC_ALL": "C"})  # fmt: skip
     except (OSError, subprocess.SubprocessError):
         return None
     return done.stdout if done.returncode == 0 else None
@@ -49,13 +50,17 @@ def cpu_model_from_cpuinfo(text: str, lscpu: str | None = None) -> str | None:
         return fields["model name"]
     if "CPU part" not in fields:
         return fields.get("Hardware") or fields.get("cpu model") or None
-    named: dict[str, str] = {}
+    vendors: list[str] = []
+    models: list[str] = []  # one per kind of core (big.LITTLE: Cortex-A55 and Cortex-A76)
     for line in (lscpu or "").splitlines():
         key, sep, value = line.partition(":")
-        if sep and value.strip() and value.strip() != "-" and key.strip() not in named:
-            named[key.strip()] = value.strip()
-    if named.get("Model name"):
-        return " ".join(filter(None, [named.get("Vendor ID"), named["Model name"]]))
+        key, value = key.strip(), value.strip()
+        if sep and value and value != "-":
+            found = {"Vendor ID": vendors, "Model name": models}.get(key)
+            if found is not None and value not in found:
+                found.append(value)
+    if models:
+        return " ".join(filter(None, [vendors[0] if len(set(vendors)) == 1 else None, " + ".join(models)]))
     return f"implementer {fields.get('CPU implementer', '?')} part {fields['CPU part']}"
 
 

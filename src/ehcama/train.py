@@ -82,11 +82,11 @@ def use_threads(threads: int) -> None:
 
 
 EVAL_SEED_OFFSET = 1_000_003
+"""Evaluation environments use ``seed + EVAL_SEED_OFFSET``: never the training episodes."""
+
 # The sizes of a torch.Generator's state: a CPU generator's (Mersenne Twister) and a CUDA
 # generator's (Philox seed and offset), which tell on which kind of device a checkpoint was written.
-_CPU_GENERATOR_BYTES = 5056
-_CUDA_GENERATOR_BYTES = 16
-"""Evaluation environments use ``seed + EVAL_SEED_OFFSET``: never the training episodes."""
+_GENERATOR_BYTES = {"cpu": 5056, "cuda": 16}
 
 
 def is_off_policy(method: str) -> bool:
@@ -402,7 +402,7 @@ class Trainer:
         or back) holds states that this device's generator cannot take (the CPU's Mersenne
         Twister is 5,056 bytes, CUDA's Philox seed and offset 16): both generators are then
         seeded from a hash of those states, so that the same checkpoint always continues the
-        same way on a given device, and train.log and ``eval.json`` (``device_changed_at``) say
+        same way on the CPU (on CUDA as far as its kernels are deterministic), and train.log and ``eval.json`` (``device_changed_at``) say
         that this is not an exact resume (the kernels differ too)."""
         states = {"act": rng["act"].cpu(), "sample": rng["sample"].cpu()}
         gens = {"act": self.act_gen, "sample": self.sample_gen}
@@ -410,16 +410,19 @@ class Trainer:
             for k, gen in gens.items():
                 gen.set_state(states[k])
             return
-        sizes = {states[k].numel() for k in gens} | {gens[k].get_state().numel() for k in gens}
-        if sizes != {_CPU_GENERATOR_BYTES, _CUDA_GENERATOR_BYTES}:
-            raise RuntimeError(f"generator states of {sorted(s.numel() for s in states.values())} bytes fit no device")
+        written = {states[k].numel() for k in gens}
+        other = [kind for kind, size in _GENERATOR_BYTES.items() if kind != self.device.type and written == {size}]
+        if not other or rng.get("device", other[0]) != other[0]:
+            raise RuntimeError(f"generator states of {sorted(s.numel() for s in states.values())} bytes "
+                               f"(written on {rng.get('device', 'an unnamed device')}) fit neither this {self.device.type} "
+                               "nor the other kind of device")  # fmt: skip
         digest = hashlib.sha256(b"".join(states[k].numpy().tobytes() for k in sorted(states))).digest()
         seed = int.from_bytes(digest[:8], "little") >> 1  # (a non-negative int64)
         self.act_gen.manual_seed(seed)
         self.sample_gen.manual_seed(seed + 1)
         self._device_moves.append(self.episodes)
         log.warning("checkpoint written on %s, resumed on %s: its generators are seeded anew from its states "
-                    "(not an exact resume)", rng.get("device", "the other kind of device"), self.device.type)  # fmt: skip
+                    "(not an exact resume)", other[0], self.device.type)  # fmt: skip
 
     def checkpoint(self) -> None:
         """Write ``checkpoints/last.pt`` atomically, after checking that every parameter is finite."""
