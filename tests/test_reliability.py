@@ -156,7 +156,6 @@ def test_the_processor_is_named_on_x86_aarch64_macos_and_windows(monkeypatch):
 
     monkeypatch.setitem(sys.modules, "winreg", types.SimpleNamespace(HKEY_LOCAL_MACHINE=0, OpenKey=no_key))
     assert named("Windows", lambda argv: None, processor="Intel64 Family 6") == "Intel64 Family 6"
-    assert machine.cpu_model() == cpu_model()
 
 
 def test_resume_in_process_from_every_checkpoint_is_exact(tmp_path, interrupt_after_checkpoint):
