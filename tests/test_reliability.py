@@ -292,6 +292,52 @@ def test_a_checkpoint_of_the_other_kind_of_device_continues_with_generators_seed
         assert "does not match this run" in err and "fit neither this cpu nor the other kind" in err and last.read_bytes() == before
 
 
+def test_a_run_moves_to_a_device_this_machine_has_with_resume_and_device(tmp_path, capsys, interrupt_after_checkpoint):
+    # A run started with device="cuda" and continued on a machine without CUDA: a plain resume is
+    # refused in one line that says how to go on; `--device cpu` continues it there, as the run
+    # it is, and config.json says so from then on.
+    cfg = replace(preset("smoke"), device="cpu", episodes=12, checkpoint_every=4, eval_every=4, final_eval_episodes=2)
+    whole, run = tmp_path / "whole", tmp_path / "run"
+    Trainer(cfg, whole, progress=False).train()
+    interrupt_after_checkpoint(cfg, run, 2)
+    config_path, last = run / "config.json", run / "checkpoints" / "last.pt"
+    written = json.loads(config_path.read_text())
+    written["config"]["device"] = "cuda"  # as a GPU machine wrote them (its generator states aside: above)
+    config_path.write_text(json.dumps(written))
+    payload = load_checkpoint(last)
+    payload["config"]["device"] = "cuda"
+    save_checkpoint(last, payload)
+
+    def files() -> dict[Path, bytes]:
+        return {p: p.read_bytes() for p in sorted(run.rglob("*")) if p.is_file() and p.name != "train.log"}
+
+    before = files()
+    refusals = [("--device", "tpu"), ("--device", "cuda:x")]
+    if not torch.cuda.is_available():
+        refusals += [(), ("--device", "cuda")]
+    for extra in refusals:
+        code, _, err = run_cli(capsys, "train", "--resume", str(run), *extra)
+        assert code == 2 and err.startswith("ehcama: error: ") and err.count("\n") == 1, err
+        assert files() == before
+    if not torch.cuda.is_available():
+        code, _, err = run_cli(capsys, "train", "--resume", str(run))
+        assert "runs on device 'cuda'" in err and f"`ehcama train --resume {run} --device cpu`" in err, err
+    code, _, err = run_cli(capsys, "train", "--resume", str(run), "--device", "cpu", "--no-progress")
+    assert code == 0, err
+    assert json.loads(config_path.read_text()) == {**written, "config": {**written["config"], "device": "cpu"}}
+    assert "device of the run set to 'cpu' (was 'cuda') in config.json" in (run / "train.log").read_text()
+    # the same device kind, so an exact resume: the run is the one trained without a stop
+    assert results(run) == results(whole)
+    assert all(rows(run / name) == rows(whole / name) for name in ("metrics.csv", "eval.csv"))
+    # other fields than the device still have to match the checkpoint's
+    payload["config"]["lr"] = payload["config"]["lr"] * 2
+    other = tmp_path / "other"
+    interrupt_after_checkpoint(cfg, other, 1)
+    save_checkpoint(other / "checkpoints" / "last.pt", payload)
+    code, _, err = run_cli(capsys, "train", "--resume", str(other), "--device", "auto")
+    assert code == 2 and "was written with a different config" in err, err
+
+
 def test_a_resume_takes_the_checkpoint_that_is_further_on(tmp_path, capsys, caplog, interrupt_after_checkpoint):
     cfg = replace(preset("smoke"), device="cpu", episodes=16, checkpoint_every=4, eval_every=4, final_eval_episodes=2)
     run, last = tmp_path / "run", tmp_path / "run" / "checkpoints" / "last.pt"

@@ -90,7 +90,7 @@ def _load_into(module: torch.nn.Module, key: str, run_dir: Path, file: Path, wha
     """Load ``payload[key]`` of ``file`` (``what``: the checkpoint or ``policy.pt`` of ``run_dir``,
     written with ``cfg``) into ``module``; returns the payload. One-line errors."""
     payload = load_checkpoint(file, map_location=device)
-    if payload.get("config") != cfg.to_dict():
+    if not cfg.same_run(payload.get("config")):
         raise ValueError(f"{run_dir}: {what} was written with a different config than config.json")
     try:
         module.load_state_dict(payload[key])

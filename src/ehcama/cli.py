@@ -236,7 +236,7 @@ def _read_config_file(path: Path) -> dict[str, Any]:
 @click.option("--preset", "preset_name", default="quick", show_default=True, help="paper, quick, converged or smoke.")
 @click.option("--seed", default=0, show_default=True, help="Seed of the run.")
 @click.option("--out", default=None, type=click.Path(path_type=Path), help="Run directory (default: a new one under runs/).")
-@click.option("--device", default=None, help="auto, cpu, cuda or cuda:K (default: the preset's, auto).")
+@click.option("--device", default=None, help="auto, cpu, cuda or cuda:K (default: the preset's, auto); with --resume, moves the run there.")
 @click.option("--episodes", default=None, type=int, help="Training episodes (default: the preset's).")
 @click.option("--config", "config_file", default=None, type=click.Path(path_type=Path), help="JSON file of TrainConfig fields (applied before --set).")
 @click.option("--set", "overrides", multiple=True, metavar="KEY=VALUE", help="Override any TrainConfig field (env.NAME for the scenario); repeatable.")
@@ -257,11 +257,11 @@ def train(ctx: click.Context, method: str, uavs: int, preset_name: str, seed: in
 
     if resume_dir is not None:
         given = [f"--{name.replace('_', '-')}" for name in ctx.params
-                 if name not in ("resume_dir", "progress")
+                 if name not in ("resume_dir", "progress", "device")
                  and ctx.get_parameter_source(name) is not click.core.ParameterSource.DEFAULT]  # fmt: skip
         if given:
             _fail(f"--resume continues a run with its own config; drop {', '.join(given)}")
-        result = resume_training(resume_dir, progress=progress)
+        result = resume_training(resume_dir, progress=progress, device=device)
         click.echo((resume_dir / "eval.md").read_text())
         click.echo(f"run directory: {resume_dir} (trained {result['train_episodes']} episodes)")
         return

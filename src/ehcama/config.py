@@ -164,6 +164,14 @@ class TrainConfig:
     def to_dict(self) -> dict[str, Any]:
         return asdict(self)
 
+    def same_run(self, config: dict[str, Any] | None) -> bool:
+        """Whether ``config`` (a :meth:`to_dict`, as a checkpoint stores it) is this run's, up to
+        where it runs: ``device`` says where, not what, so a run moved to another device with
+        ``ehcama train --resume DIR --device D`` keeps its checkpoints."""
+        if not isinstance(config, dict):
+            return False
+        return {**config, "device": None} == {**self.to_dict(), "device": None}
+
     @classmethod
     def from_dict(cls, data: dict[str, Any]) -> TrainConfig:
         """Inverse of :meth:`to_dict`; unknown keys are rejected with the accepted ones."""

@@ -360,7 +360,7 @@ class Trainer:
         """Restore :meth:`state_dict` (a checkpoint of this run's config; ``source``: the file it
         was read from, for the errors, by default ``checkpoints/last.pt``)."""
         source = self.checkpoint_path if source is None else source
-        if payload.get("config") != self.cfg.to_dict():
+        if not self.cfg.same_run(payload.get("config")):
             raise ValueError(f"{source} was written with a different config than {self.run_dir / 'config.json'}")
         try:
             self.learner.load_state_dict(payload["learner"])
@@ -492,6 +492,18 @@ class Trainer:
         path = latest_checkpoint(self.run_dir)
         return None if path is None else (load_checkpoint(path, map_location=self.device), path)
 
+    def _record_device(self) -> None:
+        """A resume told to run elsewhere (``ehcama train --resume DIR --device D``) writes the new
+        device into config.json, once its checkpoint has loaded, so that the next plain resume runs
+        there too; the rest of config.json (the machine it started on) stays as it was."""
+        path = self.run_dir / "config.json"
+        data = json.loads(path.read_text())
+        was = data["config"].get("device")
+        if was != self.cfg.device and self.cfg.same_run(data["config"]):
+            data["config"]["device"] = self.cfg.device
+            atomic_write_json(path, data)
+            log.info("device of the run set to %r (was %r) in config.json", self.cfg.device, was)
+
     def _checkpoint_bytes(self) -> int:
         params = sum(p.numel() * p.element_size() for p in self.learner.parameters())
         replay = self.buffer.nbytes() if self.buffer is not None and self.cfg.checkpoint_replay else 0
@@ -552,6 +564,8 @@ class Trainer:
             self.start_collection()
             log.info("training %s on %d UAVs, preset %s, seed %d, device %s, on %s", cfg.method, cfg.env.num_uavs,
                      cfg.preset, cfg.seed, self.device, where)
+        if resume:
+            self._record_device()
         train_csv = CsvLog(self.run_dir / "metrics.csv", TRAIN_FIELDS)
         eval_csv = CsvLog(self.run_dir / "eval.csv", EVAL_FIELDS)
         writer = SummaryWriter(str(self.run_dir / "tb"), purge_step=self.episodes + 1 if resumed else None)
@@ -705,14 +719,24 @@ def write_portable(run_dir: Path) -> tuple[Path, int, bool]:
     return path, episodes, True
 
 
-def resume(run_dir: Path, progress: bool = True, threads: int | None = None) -> dict[str, Any]:
+def resume(run_dir: Path, progress: bool = True, threads: int | None = None, device: str | None = None) -> dict[str, Any]:
     """Continue the run in ``run_dir`` from its last checkpoint, or from ``PORTABLE_FILE`` when
     that is further on (or start it over when it was killed before the first one); returns its
-    final evaluation."""
+    final evaluation. ``device`` moves it to another device from now on (config.json records
+    it): a run started with ``device="cuda"`` continues on a machine without one with ``"cpu"``."""
     from ehcama.agent import read_run_config
 
     run_dir = Path(run_dir)
     cfg = read_run_config(run_dir)
+    if device is not None:
+        resolve_device(device)  # the one-line error for a device this machine lacks, before anything is written
+        cfg = cfg.with_overrides({"device": device})
+    elif not (run_dir / "eval.json").is_file():
+        try:
+            resolve_device(cfg.device)
+        except ValueError as exc:
+            raise ValueError(f"{run_dir} runs on device {cfg.device!r} ({exc}); continue it here with "
+                             f"`ehcama train --resume {run_dir} --device cpu`") from None
     if (run_dir / "eval.json").is_file():
         try:  # a run finished before runs wrote policy.pt gains it; its result stands either way
             export_policy(run_dir)
