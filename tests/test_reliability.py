@@ -308,11 +308,11 @@ def test_a_run_moves_to_a_device_this_machine_has_with_resume_and_device(tmp_pat
     payload["config"]["device"] = "cuda"
     save_checkpoint(last, payload)
 
-    def files() -> dict[Path, bytes]:
-        return {p: p.read_bytes() for p in sorted(run.rglob("*")) if p.is_file() and p.name != "train.log"}
+    def files(root: Path = run) -> dict[Path, bytes]:
+        return {p: p.read_bytes() for p in sorted(root.rglob("*")) if p.is_file() and p.name not in ("train.log", ".lock")}
 
     before = files()
-    refusals = [("--device", "tpu"), ("--device", "cuda:x")]
+    refusals = [("--device", "tpu"), ("--device", "cuda:x"), ("--device", "meta"), ("--device", "mps")]
     if not torch.cuda.is_available():
         refusals += [(), ("--device", "cuda")]
     for extra in refusals:
@@ -334,8 +334,10 @@ def test_a_run_moves_to_a_device_this_machine_has_with_resume_and_device(tmp_pat
     other = tmp_path / "other"
     interrupt_after_checkpoint(cfg, other, 1)
     save_checkpoint(other / "checkpoints" / "last.pt", payload)
+    before = files(other)
     code, _, err = run_cli(capsys, "train", "--resume", str(other), "--device", "auto")
     assert code == 2 and "was written with a different config" in err, err
+    assert files(other) == before  # config.json too: the device is written only once the checkpoint has loaded
 
 
 def test_a_resume_takes_the_checkpoint_that_is_further_on(tmp_path, capsys, caplog, interrupt_after_checkpoint):

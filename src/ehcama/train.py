@@ -31,6 +31,7 @@ import json
 import logging
 import logging.handlers
 import math
+import shlex
 import shutil
 import time
 from dataclasses import asdict
@@ -499,10 +500,15 @@ class Trainer:
         path = self.run_dir / "config.json"
         data = json.loads(path.read_text())
         was = data["config"].get("device")
-        if was != self.cfg.device and self.cfg.same_run(data["config"]):
+        if was == self.cfg.device:
+            return
+        if self.cfg.same_run(TrainConfig.from_dict(data["config"]).to_dict()):  # (as read: older files lack new fields)
             data["config"]["device"] = self.cfg.device
             atomic_write_json(path, data)
             log.info("device of the run set to %r (was %r) in config.json", self.cfg.device, was)
+        else:
+            log.warning("device %r not written into %s: its config is not this run's; the next resume needs --device again",
+                        self.cfg.device, path)  # fmt: skip
 
     def _checkpoint_bytes(self) -> int:
         params = sum(p.numel() * p.element_size() for p in self.learner.parameters())
@@ -736,7 +742,7 @@ def resume(run_dir: Path, progress: bool = True, threads: int | None = None, dev
             resolve_device(cfg.device)
         except ValueError as exc:
             raise ValueError(f"{run_dir} runs on device {cfg.device!r} ({exc}); continue it here with "
-                             f"`ehcama train --resume {run_dir} --device cpu`") from None
+                             f"`ehcama train --resume {shlex.quote(str(run_dir))} --device cpu`") from None
     if (run_dir / "eval.json").is_file():
         try:  # a run finished before runs wrote policy.pt gains it; its result stands either way
             export_policy(run_dir)

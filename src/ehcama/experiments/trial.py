@@ -175,9 +175,11 @@ def _execute(spec: TrialSpec, trial_dir: Path) -> dict[str, Any]:
         atomic_write_json(trial_dir / "spec.json", spec.to_dict())
     run_dir = trial_dir / "run"
     trained = _train(spec, run_dir)
+    from ehcama.agent import read_run_config
     from ehcama.envs import resolve_device
 
-    device = resolve_device(spec.train_config().device)
+    # evaluated where the run now lives: `ehcama train --resume RUN --device D` may have moved it
+    device = resolve_device(spec.train_config().device if is_peer(spec.method) else read_run_config(run_dir).device)
     rows = []
     for uavs, episodes in zip(spec.evals, spec.eval_episodes, strict=True):
         path = trial_dir / "evals" / f"n{uavs}.json"
