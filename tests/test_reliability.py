@@ -319,9 +319,8 @@ def test_a_run_moves_to_a_device_this_machine_has_with_resume_and_device(tmp_pat
         code, _, err = run_cli(capsys, "train", "--resume", str(run), *extra)
         assert code == 2 and err.startswith("ehcama: error: ") and err.count("\n") == 1, err
         assert files() == before
-    if not torch.cuda.is_available():
-        code, _, err = run_cli(capsys, "train", "--resume", str(run))
-        assert "runs on device 'cuda'" in err and f"`ehcama train --resume {run} --device cpu`" in err, err
+        if extra == ():  # a plain resume says how to go on
+            assert "runs on device 'cuda'" in err and f"`ehcama train --resume {run} --device cpu`" in err, err
     code, _, err = run_cli(capsys, "train", "--resume", str(run), "--device", "cpu", "--no-progress")
     assert code == 0, err
     assert json.loads(config_path.read_text()) == {**written, "config": {**written["config"], "device": "cpu"}}

@@ -500,15 +500,10 @@ class Trainer:
         path = self.run_dir / "config.json"
         data = json.loads(path.read_text())
         was = data["config"].get("device")
-        if was == self.cfg.device:
-            return
-        if self.cfg.same_run(TrainConfig.from_dict(data["config"]).to_dict()):  # (as read: older files lack new fields)
+        if was != self.cfg.device:
             data["config"]["device"] = self.cfg.device
             atomic_write_json(path, data)
             log.info("device of the run set to %r (was %r) in config.json", self.cfg.device, was)
-        else:
-            log.warning("device %r not written into %s: its config is not this run's; the next resume needs --device again",
-                        self.cfg.device, path)  # fmt: skip
 
     def _checkpoint_bytes(self) -> int:
         params = sum(p.numel() * p.element_size() for p in self.learner.parameters())
