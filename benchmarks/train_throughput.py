@@ -29,10 +29,14 @@ own time, forward and backward, mean of 3 updates) over the reference matmul: th
 ``update / matmul`` for eager code that computes the same products with the same kernels.
 
 Before and after: with ``--baseline REV`` (default: the revision before the update was made
-cheaper) each measurement runs twice, in two subprocesses started one after the other, one
-importing the package's ``src`` of ``REV`` (extracted with ``git archive`` into a temporary
-directory) and one the ``src`` next to this script; each process times its own matmul
-reference. ``--baseline none`` measures the current code only, in this process. Each process
+cheaper) each measurement runs in two subprocesses, one importing the package's ``src`` of
+``REV`` (extracted with ``git archive`` into a temporary directory) and one the ``src`` next to
+this script. Both fill their replays (one after the other), then their updates are timed in
+turns, the order alternating between repeats, each right after its own process's matmul
+reference: both revisions meet the same machine, and ``vs before`` is the median over repeats
+of the current update's time over the baseline's timed beside it (a change of a few percent
+shows there, where two runs minutes apart on a shared machine differ by more). ``--baseline
+none`` measures the current code only, in this process. Each process
 imports the package before torch, as ``ehcama train`` does, so each gets the huge-page setting of
 its revision (``ehcama/__init__.py``; ``THP_MEM_ALLOC_ENABLE=0`` in the environment turns it off
 for both, to time the code alone).
@@ -126,19 +130,24 @@ def matmul_floor(update: Any, device: torch.device, repeats: int = 3) -> float:
     return micros * 1e-6 / repeats
 
 
-def measure(method: str, hidden: int, fill: str, device: torch.device, repeats: int, flops: bool,
-            uavs: int = 20) -> dict[str, float]:  # fmt: skip
-    """Fill a fresh trainer's replay (or rollout) with whole episodes of ``fill`` and time its update."""
-    from ehcama.config import preset
-    from ehcama.train import Trainer
+class Bench:
+    """One measurement (method, width, fill) in this process: a fresh trainer whose replay (or
+    rollout) is filled with whole episodes of ``fill``; :meth:`time_once` times one matmul of
+    the reference and one update right after it, :meth:`finish` adds the figures that need no
+    repeats (profiled floor, FLOPs, collection)."""
 
-    base = preset("quick", method=method)
-    cfg = replace(base, hidden=hidden, device=str(device), buffer_capacity=2 * 16 * EPISODE, env=replace(base.env, num_uavs=uavs),
-                  threads=torch.get_num_threads())  # the --threads asked for (a config's 0 now means one)
-    a = torch.randn(2048, 2048, device=device)
-    b = torch.randn(2048, 2048, device=device)
-    with tempfile.TemporaryDirectory() as tmp:
-        trainer = Trainer(cfg, Path(tmp) / "run", progress=False)
+    def __init__(self, method: str, hidden: int, fill: str, device: torch.device, uavs: int = 20) -> None:
+        from ehcama.config import preset
+        from ehcama.train import Trainer
+
+        base = preset("quick", method=method)
+        cfg = replace(base, hidden=hidden, device=str(device), buffer_capacity=2 * 16 * EPISODE, env=replace(base.env, num_uavs=uavs),
+                      threads=torch.get_num_threads())  # the --threads asked for (a config's 0 now means one)  # fmt: skip
+        self.device = device
+        self.a = torch.randn(2048, 2048, device=device)
+        self.b = torch.randn(2048, 2048, device=device)
+        self._tmp = tempfile.TemporaryDirectory()
+        trainer = Trainer(cfg, Path(self._tmp.name) / "run", progress=False)
         # collect without updates (they are timed alone); set after construction, which refuses
         # a warm-up longer than the run
         trainer.cfg = replace(cfg, warmup_timeslots=10**9)
@@ -155,47 +164,123 @@ def measure(method: str, hidden: int, fill: str, device: torch.device, repeats: 
         if trainer.rollout is not None:
             batch = trainer.rollout.batch()
             graphs = batch.obs
-            ratio = 1 / (cfg.rollout_length * cfg.num_envs)
+            self.ratio = 1 / (cfg.rollout_length * cfg.num_envs)
         else:
             batch = None
             graphs = trainer.buffer.get(torch.arange(len(trainer.buffer), device=device)).obs
-            ratio = PAPER_RATIO
-        edges_uav = graphs.obs_uav.sum(-1).float().mean().item() if graphs.obs_uav is not None else float("nan")
-        edges_poi = graphs.obs_poi.sum(-1).float().mean().item() if graphs.obs_poi is not None else float("nan")
+            self.ratio = PAPER_RATIO
+        self.edges_uav = graphs.obs_uav.sum(-1).float().mean().item() if graphs.obs_uav is not None else float("nan")
+        self.edges_poi = graphs.obs_poi.sum(-1).float().mean().item() if graphs.obs_poi is not None else float("nan")
+        self.trainer = trainer
+        self.update = lambda: trainer.update(batch)
+        self.num_envs = cfg.num_envs
+        self.t_collect = statistics.median(collect[EPISODE // 2 :])
+        self.update()  # warm-up (allocator, lazy initialisation)
+        self.a @ self.b
 
-        def update() -> None:
-            trainer.update(batch)
+    def time_once(self) -> tuple[float, float]:
+        """Seconds of one reference matmul and of one update timed right after it."""
+        t_matmul = _timed(lambda: self.a @ self.b, self.device)
+        return _timed(self.update, self.device), t_matmul
 
-        update()  # warm-up (allocator, lazy initialisation)
-        a @ b
-        t_update, t_matmul, ratios = [], [], []
-        for _ in range(repeats):
-            t_matmul.append(_timed(lambda: a @ b, device))
-            t_update.append(_timed(update, device))
-            ratios.append(t_update[-1] / t_matmul[-1])
-        t_floor = matmul_floor(update, device)
+    def finish(self, t_update: list[float], t_matmul: list[float], flops: bool) -> dict[str, float]:
+        """The row of this measurement from its timings (one pair per repeat)."""
+        t_floor = matmul_floor(self.update, self.device)
         total_flops = float("nan")
         if flops:
             from torch.utils.flop_counter import FlopCounterMode
 
             with FlopCounterMode(display=False) as counter:
-                update()
+                self.update()
             total_flops = counter.get_total_flops()
-    t_collect = statistics.median(collect[EPISODE // 2 :])
-    t_up = statistics.median(t_update)
-    per_slot = t_collect / cfg.num_envs
-    return {
-        "edges_uav": edges_uav,
-        "edges_poi": edges_poi,
-        "collect_ms": t_collect * 1e3,
-        "update_ms": t_up * 1e3,
-        "matmul_ms": statistics.median(t_matmul) * 1e3,
-        "update_over_matmul": statistics.median(ratios),
-        "floor_over_matmul": t_floor / statistics.median(t_matmul),
-        "ratio": ratio,
-        "slots_per_s": 1 / (per_slot + ratio * t_up),
-        "gflop_per_update": total_flops / 1e9,
-    }
+        self._tmp.cleanup()
+        t_up = statistics.median(t_update)
+        per_slot = self.t_collect / self.num_envs
+        return {
+            "edges_uav": self.edges_uav,
+            "edges_poi": self.edges_poi,
+            "collect_ms": self.t_collect * 1e3,
+            "update_ms": t_up * 1e3,
+            "matmul_ms": statistics.median(t_matmul) * 1e3,
+            "update_over_matmul": statistics.median(u / m for u, m in zip(t_update, t_matmul, strict=True)),
+            "floor_over_matmul": t_floor / statistics.median(t_matmul),
+            "ratio": self.ratio,
+            "slots_per_s": 1 / (per_slot + self.ratio * t_up),
+            "gflop_per_update": total_flops / 1e9,
+        }
+
+
+def measure(method: str, hidden: int, fill: str, device: torch.device, repeats: int, flops: bool,
+            uavs: int = 20) -> dict[str, float]:  # fmt: skip
+    """Fill a fresh trainer's replay (or rollout) with whole episodes of ``fill`` and time its update."""
+    bench = Bench(method, hidden, fill, device, uavs)
+    timings = [bench.time_once() for _ in range(repeats)]
+    return bench.finish([u for u, _ in timings], [m for _, m in timings], flops)
+
+
+class Worker:
+    """A :class:`Bench` in a subprocess that imports the package from ``src``, driven over its
+    stdin and stdout (``--worker``): it fills its replay when started, then times one update per
+    ``go`` line and prints the row on ``end``. Lines it writes for the driver start with ``@@``."""
+
+    def __init__(self, src: Path, args: argparse.Namespace, method: str, hidden: int, fill: str) -> None:
+        env = {**os.environ, "PYTHONPATH": str(src)}
+        if ehcama.huge_pages_by_default:  # not the user's choice: each revision makes its own
+            env.pop("THP_MEM_ALLOC_ENABLE")
+            env.pop("EHCAMA_THP_DEFAULT")
+        cmd = [sys.executable, __file__, "--worker", "--methods", method, "--hidden", str(hidden), "--fills", fill,
+               "--device", args.device, "--threads", str(args.threads), "--uavs", str(args.uavs)]  # fmt: skip
+        if args.no_flops:
+            cmd.append("--no-flops")
+        self.proc = subprocess.Popen(cmd, env=env, stdin=subprocess.PIPE, stdout=subprocess.PIPE, text=True)
+        self.read()  # filled and warmed up
+
+    def read(self) -> Any:
+        assert self.proc.stdout is not None
+        for line in self.proc.stdout:
+            if line.startswith("@@"):
+                return json.loads(line[2:])
+        raise RuntimeError(f"benchmark worker exited with code {self.proc.wait()} (its error is above)")
+
+    def send(self, command: str) -> Any:
+        assert self.proc.stdin is not None
+        self.proc.stdin.write(command + "\n")
+        self.proc.stdin.flush()
+        return self.read()
+
+    def close(self) -> None:
+        self.proc.kill()
+        self.proc.wait()
+
+
+def serve(method: str, hidden: int, fill: str, device: torch.device, flops: bool, uavs: int) -> None:
+    """The ``--worker`` side of :class:`Worker`."""
+    bench = Bench(method, hidden, fill, device, uavs)
+    print("@@null", flush=True)
+    t_update: list[float] = []
+    t_matmul: list[float] = []
+    for line in sys.stdin:
+        if line.strip() == "go":
+            u, m = bench.time_once()
+            t_update.append(u)
+            t_matmul.append(m)
+            print(f"@@{json.dumps([u, m])}", flush=True)
+        elif line.strip() == "end":
+            print(f"@@{json.dumps(bench.finish(t_update, t_matmul, flops))}", flush=True)
+            return
+
+
+def interleaved(workers: list[Worker], repeats: int) -> tuple[list[dict[str, float]], list[float]]:
+    """Time the workers' updates in turns (the order alternating from one repeat to the next),
+    so that every revision meets the same machine; returns their rows and, per repeat, the
+    last worker's update time over the first's."""
+    times: list[list[float]] = [[] for _ in workers]
+    for r in range(repeats):
+        order = range(len(workers)) if r % 2 == 0 else reversed(range(len(workers)))
+        for k in order:
+            times[k].append(workers[k].send("go")[0])
+    rows = [worker.send("end") for worker in workers]
+    return rows, [b / a for a, b in zip(times[0], times[-1], strict=True)]
 
 
 def _extract(rev: str, into: Path) -> Path:
@@ -206,21 +291,6 @@ def _extract(rev: str, into: Path) -> Path:
     with tarfile.open(archive) as tar:
         tar.extractall(into, filter="data")
     return into / "src"
-
-
-def _worker(src: Path, args: argparse.Namespace, method: str, hidden: int, fill: str) -> dict[str, float]:
-    """Run one measurement in a subprocess that imports the package from ``src``."""
-    env = {**os.environ, "PYTHONPATH": str(src)}
-    if ehcama.huge_pages_by_default:  # not the user's choice: each revision makes its own
-        env.pop("THP_MEM_ALLOC_ENABLE")
-        env.pop("EHCAMA_THP_DEFAULT")
-    cmd = [sys.executable, __file__, "--worker", "--methods", method, "--hidden", str(hidden), "--fills", fill,
-           "--device", args.device, "--repeats", str(args.repeats), "--threads", str(args.threads),
-           "--uavs", str(args.uavs)]  # fmt: skip
-    if args.no_flops:
-        cmd.append("--no-flops")
-    out = subprocess.run(cmd, env=env, check=True, capture_output=True, text=True).stdout
-    return json.loads(out.strip().splitlines()[-1])
 
 
 def main() -> None:
@@ -246,27 +316,35 @@ def main() -> None:
     widths = [int(h) for h in args.hidden.split(",")]
     fills = args.fills.split(",")
     if args.worker:
-        print(json.dumps(measure(methods[0], widths[0], fills[0], device, args.repeats, not args.no_flops, args.uavs)))
+        serve(methods[0], widths[0], fills[0], device, not args.no_flops, args.uavs)
         return
     print(f"N = {args.uavs}, device {device}, torch {torch.__version__}, threads {torch.get_num_threads()}, "
           f"baseline {args.baseline}; medians of {args.repeats} repeats; edges: UAVs / PoIs observed per UAV and timeslot")  # fmt: skip
     print(f"{'method':<10} {'d':>4} {'fill':<10} {'edges':>11} {'code':<9} {'collect ms':>10} {'update ms':>10} "
-          f"{'matmul ms':>10} {'upd/matmul':>10} {'mm/matmul':>9} {'slots/s':>8} {'GFLOP/upd':>10}")  # fmt: skip
+          f"{'matmul ms':>10} {'upd/matmul':>10} {'mm/matmul':>9} {'slots/s':>8} {'GFLOP/upd':>10} {'vs before':>10}")  # fmt: skip
     with tempfile.TemporaryDirectory() as tmp:
-        versions: list[tuple[str, Path | None]] = [("current", None)]
-        if args.baseline != "none":
-            versions = [(args.baseline, _extract(args.baseline, Path(tmp))), ("current", ROOT / "src")]
+        baseline = None if args.baseline == "none" else _extract(args.baseline, Path(tmp))
         for method in methods:
             for hidden in widths:
                 for fill in fills:
-                    for name, src in versions:
-                        r = measure(method, hidden, fill, device, args.repeats, not args.no_flops, args.uavs) if src is None \
-                            else _worker(src, args, method, hidden, fill)  # fmt: skip
+                    if baseline is None:
+                        rows = [("current", measure(method, hidden, fill, device, args.repeats, not args.no_flops, args.uavs), "")]
+                    else:
+                        workers = []
+                        try:
+                            for src in (baseline, ROOT / "src"):  # filled one after the other
+                                workers.append(Worker(src, args, method, hidden, fill))
+                            (before, after), paired = interleaved(workers, args.repeats)
+                        finally:
+                            for worker in workers:
+                                worker.close()
+                        rows = [(args.baseline, before, ""), ("current", after, f"{statistics.median(paired):.3f}")]
+                    for name, r, versus in rows:
                         edges = "-" if r["edges_uav"] != r["edges_uav"] else f"{r['edges_uav']:.1f} / {r['edges_poi']:.1f}"
                         print(f"{method:<10} {hidden:>4} {fill:<10} {edges:>11} {name:<9} {r['collect_ms']:>10.1f} "
                               f"{r['update_ms']:>10.1f} {r['matmul_ms']:>10.1f} {r['update_over_matmul']:>10.2f} "
                               f"{r['floor_over_matmul']:>9.2f} "
-                              f"{r['slots_per_s']:>8.0f} {r['gflop_per_update']:>10.2f}", flush=True)  # fmt: skip
+                              f"{r['slots_per_s']:>8.0f} {r['gflop_per_update']:>10.2f} {versus:>10}", flush=True)  # fmt: skip
 
 
 if __name__ == "__main__":

@@ -453,6 +453,34 @@ def test_relative_encoder_sees_own_position_and_ignores_unobserved_entities() ->
         torch.testing.assert_close(encoder(padded), base)  # an unobserved PoI never matters
 
 
+def test_relative_pairs_are_the_observed_pairs_and_are_shared_until_the_observation_changes() -> None:
+    from ehcama.nn.hgat import relative_edges
+
+    obs = random_obs(3, 7, 9, seed=2)
+    pairs = relative_edges(obs, obs.obs_uav, obs.uav, 5.0)
+    b, i, j = obs.obs_uav.nonzero(as_tuple=True)  # the dense reference, row-major
+    pos = obs.uav[..., :2]
+    assert torch.equal(pairs.uav_row, b * 7 + i)
+    assert torch.equal(pairs.uav, torch.cat([(pos[b, j] - pos[b, i]) * 5.0, obs.uav[b, j, 2:]], -1))
+    b, i, k = obs.obs_poi.nonzero(as_tuple=True)
+    assert torch.equal(pairs.poi_row, b * 7 + i)
+    assert torch.equal(pairs.poi, (obs.poi[b, k] - pos[b, i]) * 5.0)
+
+    torch.manual_seed(0)
+    actor = GraphEncoder(hidden=HIDDEN, relative=True, relative_scale=5.0)
+    critic = GraphEncoder(hidden=HIDDEN, relative=True, relative_scale=5.0)
+    with torch.no_grad():
+        out = actor(obs)
+        shared = obs.__dict__["_relative_edges"][1]
+        critic(obs)
+        assert obs.__dict__["_relative_edges"][1] is shared  # one computation for every network
+        obs.uav[0, 0, :2] += 0.05  # an in-place change of the observation: computed again
+        moved = actor(obs)
+        assert obs.__dict__["_relative_edges"][1] is not shared
+        fresh = ReconObs(obs.uav.clone(), obs.poi, obs.obs_uav, obs.obs_poi, obs.comm)
+        assert torch.equal(moved, actor(fresh)) and not torch.equal(moved, out)
+
+
 def test_log_std_bounds_clamp_and_tanh():
     from ehcama.nn import SquashedGaussianHead
 

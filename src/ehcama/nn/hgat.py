@@ -31,10 +31,71 @@ class EdgeGroup:
     row: Tensor
 
 
-def edges_of(mask: Tensor) -> tuple[Tensor, Tensor, Tensor]:
-    """``(b, i, j)`` index tensors of the True entries of ``mask (B, N, M)``, row-major."""
-    b, i, j = mask.nonzero(as_tuple=True)
-    return b, i, j
+def edges_of(mask: Tensor) -> tuple[Tensor, Tensor]:
+    """The True entries of ``mask (B, N, M)``, row-major, as ``(row, j)``: the flat query
+    index ``row = b * N + i`` and the entity index ``j`` of each.
+
+    One ``nonzero`` of the flattened mask and integer arithmetic: the same entries in the same
+    order as ``mask.nonzero()``, at two thirds of its cost.
+    """
+    m = mask.shape[-1]
+    flat = mask.reshape(-1).nonzero().squeeze(1)
+    return flat.div(m, rounding_mode="floor"), flat.remainder(m)
+
+
+@dataclass
+class RelativeEdges:
+    """An observation's pairs as the relative encoders read them, before any weights.
+
+    Attributes:
+        uav: ``(E_u, uav_dim)`` per observed UAV j of query i: ``(pos_j - pos_i) * scale`` and
+            j's other features.
+        uav_row: ``(E_u,)`` flat query index ``b * N + i`` of each.
+        poi: ``(E_p, 2)`` per observed PoI k: ``(poi_k - pos_i) * scale``.
+        poi_row: ``(E_p,)`` flat query index of each.
+    """
+
+    uav: Tensor
+    uav_row: Tensor
+    poi: Tensor
+    poi_row: Tensor
+
+
+def relative_edges(obs: ReconObs, obs_uav: Tensor, uav: Tensor, scale: float) -> RelativeEdges:
+    """The observed pairs of ``obs`` (UAVs under ``obs_uav``, PoIs under ``obs.obs_poi``) with
+    their relative features; ``uav (B, N, k)`` are the UAV features the pairs carry.
+
+    Gathers go through ``index_select`` on flattened tensors (a copy of whole rows, a third of
+    the cost of advanced indexing; the same values).
+    """
+    b, n, _ = uav.shape
+    rows, j = edges_of(obs_uav)
+    pos = obs.uav[..., :2].reshape(b * n, 2)
+    seen = uav.reshape(b * n, uav.shape[-1]).index_select(0, rows - rows.remainder(n) + j)  # row b * N + j
+    rel = (seen[:, :2] - pos.index_select(0, rows)) * scale
+    near_uav = torch.cat([rel, seen[:, 2:]], dim=-1)
+    poi_rows, k = edges_of(obs.obs_poi)
+    m = obs.poi.shape[1]
+    poi = obs.poi.reshape(b * m, obs.poi.shape[-1]).index_select(0, poi_rows.div(n, rounding_mode="floor") * m + k)
+    rel_poi = (poi - pos.index_select(0, poi_rows)) * scale
+    return RelativeEdges(near_uav, rows, rel_poi, poi_rows)
+
+
+def _cached_relative_edges(obs: ReconObs, scale: float) -> RelativeEdges:
+    """:func:`relative_edges` of ``obs``'s own graph, computed once per observation for all the
+    networks that encode it (actor and critics, their targets): kept on the observation, keyed
+    on the identity and in-place version of every tensor it reads, and never for tensors that
+    require grad (the result would tie one autograd graph to the next)."""
+    sources = (obs.uav, obs.poi, obs.obs_uav, obs.obs_poi)
+    if any(t.requires_grad for t in sources):
+        return relative_edges(obs, obs.obs_uav, obs.uav, scale)
+    key = (scale, *((id(t), t._version) for t in sources))
+    cached = obs.__dict__.get("_relative_edges")
+    if cached is not None and cached[0] == key:
+        return cached[1]
+    edges = relative_edges(obs, obs.obs_uav, obs.uav, scale)
+    obs.__dict__["_relative_edges"] = (key, edges)
+    return edges
 
 
 class HGATLayer(nn.Module):
@@ -110,12 +171,13 @@ class HGATLayer(nn.Module):
             return q.new_zeros(b, n, self.hidden)
         k = self.keys[index](edges.features).view(-1, heads, hd)
         v = self.values[index](edges.features).view(-1, heads, hd)
-        scores = (q_rows[edges.row] * k).sum(-1) * hd**-0.5  # (E, heads)
+        # index_select rather than advanced indexing: the same values, a third of the cost
+        scores = (q_rows.index_select(0, edges.row) * k).sum(-1) * hd**-0.5  # (E, heads)
         row_max = scores.new_full((rows, heads), float("-inf"))
         row_max = row_max.scatter_reduce(0, edges.row.unsqueeze(1).expand_as(scores), scores.detach(), "amax")
-        weights = (scores - row_max[edges.row]).exp()
+        weights = (scores - row_max.index_select(0, edges.row)).exp()
         total = scores.new_zeros(rows, heads).index_add_(0, edges.row, weights)
-        weights = weights / total[edges.row]
+        weights = weights / total.index_select(0, edges.row)
         out = q.new_zeros(rows, heads, hd).index_add_(0, edges.row, weights.unsqueeze(-1) * v)
         return out.view(b, n, self.hidden)
 
@@ -245,16 +307,14 @@ class GraphEncoder(nn.Module):
         e_uav = self.uav_encoder(own)
         if self.relative:
             assert self.neighbour_encoder is not None
-            n = uav.shape[1]
-            pos = obs.uav[..., :2]
             # Only the observed pairs are encoded (about 2 PoIs and 1.3 UAVs per UAV at the
             # paper's density): an edge list instead of dense (N x M) pairwise tensors.
-            b, i, j = edges_of(obs_uav)
-            rel = (pos[b, j] - pos[b, i]) * self.relative_scale
-            near_uav = EdgeGroup(self.neighbour_encoder(torch.cat([rel, uav[b, j, 2:]], dim=-1)), b * n + i)
-            b, i, j = edges_of(obs.obs_poi)
-            rel_poi = (obs.poi[b, j] - pos[b, i]) * self.relative_scale
-            near_poi = EdgeGroup(self.poi_encoder(rel_poi), b * n + i)
+            if uav_extra is None:  # the observation's own pairs, shared by every network
+                pairs = _cached_relative_edges(obs, self.relative_scale)
+            else:
+                pairs = relative_edges(obs, obs_uav, uav, self.relative_scale)
+            near_uav = EdgeGroup(self.neighbour_encoder(pairs.uav), pairs.uav_row)
+            near_poi = EdgeGroup(self.poi_encoder(pairs.poi), pairs.poi_row)
             observed = self.observe(e_uav, [near_uav, near_poi], [None, None])
         else:
             e_poi = self.poi_encoder(obs.poi)

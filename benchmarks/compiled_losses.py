@@ -1,0 +1,79 @@
+"""Whether ``torch.compile`` makes an update cheaper: one update with the learner's losses
+compiled (forward and backward, dynamic shapes: the edge lists change size with every
+minibatch) against the same update in eager mode, timed in turns in one process, on the replay
+of ``benchmarks/train_throughput.py`` (``Bench``: whole episodes of a fill, minibatch of 128
+timeslots x 20 UAVs, each update right after one 2048^3 float32 matmul).
+
+Dynamo cannot trace a Gaussian draw from a ``torch.Generator`` at a symbolic shape, so here both
+modes draw the policy's noise from torch's global generator (the same cost; the learner's own
+generator keeps training reproducible). The ``nonzero`` of the edge lists is captured as an
+operation of data-dependent size (``capture_dynamic_output_shape_ops``). The code is compiled
+as it stands, graph breaks included (the check for an empty edge list, the shared pairs'
+cache): the script prints how many graphs it made.
+
+    python benchmarks/compiled_losses.py [--method ehcama] [--hidden 64] [--fill heuristic]
+        [--repeats 11] [--threads 1]
+"""
+
+from __future__ import annotations
+
+import argparse
+import statistics
+import sys
+import time
+from pathlib import Path
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+from train_throughput import Bench  # noqa: E402  (imports ehcama before torch, as training does)
+
+# isort: split
+import torch  # noqa: E402
+
+
+def _global_rng_rsample(orig):  # noqa: ANN001, ANN202
+    def rsample(mu, log_std, deterministic, generator=None):  # noqa: ANN001, ANN202
+        return orig(mu, log_std, deterministic, None)
+
+    return rsample
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--method", default="ehcama")
+    parser.add_argument("--hidden", type=int, default=64)
+    parser.add_argument("--fill", default="heuristic")
+    parser.add_argument("--repeats", type=int, default=11)
+    parser.add_argument("--threads", type=int, default=1)
+    args = parser.parse_args()
+    torch.set_num_threads(args.threads)
+    import ehcama.nn.heads as heads
+
+    heads.squashed_gaussian_rsample = _global_rng_rsample(heads.squashed_gaussian_rsample)
+    torch._dynamo.config.capture_dynamic_output_shape_ops = True
+    bench = Bench(args.method, args.hidden, args.fill, torch.device("cpu"))
+    trainer = bench.trainer
+    eager = trainer.learner.losses
+    compiled = torch.compile(eager, dynamic=True)
+    t0 = time.perf_counter()
+    trainer.learner.losses = compiled
+    for _ in range(3):  # compile (and recompile for the first new sizes)
+        bench.update()
+    from torch._dynamo.utils import counters
+
+    print(f"{args.method}, d = {args.hidden}, {args.fill} fill, threads {torch.get_num_threads()}: "
+          f"compiled in {time.perf_counter() - t0:.0f} s, {counters['stats']['unique_graphs']} graphs")  # fmt: skip
+    rows: dict[str, list[tuple[float, float]]] = {"eager": [], "compiled": []}
+    for r in range(args.repeats):
+        for name in (("eager", "compiled") if r % 2 == 0 else ("compiled", "eager")):
+            trainer.learner.losses = eager if name == "eager" else compiled
+            rows[name].append(bench.time_once())
+    for name, times in rows.items():
+        update = statistics.median(u for u, _ in times)
+        ratio = statistics.median(u / m for u, m in times)
+        print(f"{name:<9} update {update * 1e3:7.1f} ms   upd/matmul {ratio:5.2f}")
+    paired = statistics.median(c[0] / e[0] for c, e in zip(rows["compiled"], rows["eager"], strict=True))
+    print(f"compiled / eager, median over repeats: {paired:.3f}")
+
+
+if __name__ == "__main__":
+    main()
