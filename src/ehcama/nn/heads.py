@@ -67,7 +67,7 @@ def squashed_gaussian_rsample(
     else:
         # randn_like without a generator: the same draw, and one that torch.compile can trace
         # at a dynamic shape (benchmarks/compiled_losses.py)
-        eps = torch.randn_like(mu) if generator is None else torch.randn(mu.shape, generator=generator, device=mu.device, dtype=mu.dtype)
+        eps = torch.randn_like(mu, memory_format=torch.contiguous_format) if generator is None else torch.randn(mu.shape, generator=generator, device=mu.device, dtype=mu.dtype)
         u = mu + log_std.exp() * eps
         log_normal = -0.5 * eps.square() - log_std - _LOG_SQRT_2PI
     log_prob = (log_normal - tanh_log_det_jacobian(u)).sum(dim=-1)

@@ -85,7 +85,9 @@ def _cached_relative_edges(obs: ReconObs, scale: float) -> RelativeEdges:
     """:func:`relative_edges` of ``obs``'s own graph, computed once per observation for all the
     networks that encode it (actor and critics, their targets): kept on the observation, keyed
     on the identity and in-place version of every tensor it reads, and never for tensors that
-    require grad (the result would tie one autograd graph to the next)."""
+    require grad (the result would tie one autograd graph to the next). Writes that bypass the
+    version counter (through ``.data`` or a NumPy view) are not seen: replace the observation's
+    tensors, or build a new observation, instead."""
     sources = (obs.uav, obs.poi, obs.obs_uav, obs.obs_poi)
     if any(t.requires_grad for t in sources):
         return relative_edges(obs, obs.obs_uav, obs.uav, scale)
