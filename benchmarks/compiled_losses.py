@@ -4,15 +4,19 @@ minibatch) against the same update in eager mode, timed in turns in one process,
 of ``benchmarks/train_throughput.py`` (``Bench``: whole episodes of a fill, minibatch of 128
 timeslots x 20 UAVs, each update right after one 2048^3 float32 matmul).
 
-Dynamo cannot trace a Gaussian draw from a ``torch.Generator`` at a symbolic shape, so here both
-modes draw the policy's noise from torch's global generator (the same cost; the learner's own
-generator keeps training reproducible). The ``nonzero`` of the edge lists is captured as an
-operation of data-dependent size (``capture_dynamic_output_shape_ops``). The code is compiled
-as it stands, graph breaks included (the check for an empty edge list, the shared pairs'
-cache): the script prints how many graphs it made.
+The policy's noise comes from the trainer's ``torch.Generator``, as in training: Dynamo cannot
+trace that draw, so it runs eagerly between compiled graphs (``ehcama.nn.heads.standard_normal``;
+the same numbers). ``--global-rng`` draws it from torch's global generator instead, which Dynamo
+traces (fewer graphs; a run would then no longer be reproducible from its seed alone). The
+``nonzero`` of the edge lists is captured as an operation of data-dependent size
+(``capture_dynamic_output_shape_ops``); under compilation the encoders skip the shared pairs'
+cache and the empty-edge-list shortcut (the same results), so that besides the draws only the
+critics' freezing in the actor loss breaks the graph; the script prints how many graphs it
+made. On CUDA (``--device cuda``), where an update is many small kernel launches, fusion may
+matter more than on the CPU.
 
     python benchmarks/compiled_losses.py [--method ehcama] [--hidden 64] [--fill heuristic]
-        [--repeats 11] [--threads 1]
+        [--repeats 11] [--threads 1] [--device cpu] [--global-rng]
 """
 
 from __future__ import annotations
@@ -44,13 +48,19 @@ def main() -> None:
     parser.add_argument("--fill", default="heuristic")
     parser.add_argument("--repeats", type=int, default=11)
     parser.add_argument("--threads", type=int, default=1)
+    parser.add_argument("--device", default="cpu", help="cpu, cuda or auto")
+    parser.add_argument("--global-rng", action="store_true", help="draw the policy noise from the global RNG")
     args = parser.parse_args()
     torch.set_num_threads(args.threads)
     import ehcama.nn.heads as heads
 
-    heads.squashed_gaussian_rsample = _global_rng_rsample(heads.squashed_gaussian_rsample)
+    if args.global_rng:
+        heads.squashed_gaussian_rsample = _global_rng_rsample(heads.squashed_gaussian_rsample)
     torch._dynamo.config.capture_dynamic_output_shape_ops = True
-    bench = Bench(args.method, args.hidden, args.fill, torch.device("cpu"))
+    from ehcama.envs import resolve_device
+
+    device = resolve_device(args.device)
+    bench = Bench(args.method, args.hidden, args.fill, device)
     trainer = bench.trainer
     eager = trainer.learner.losses
     compiled = torch.compile(eager, dynamic=True)
@@ -60,7 +70,7 @@ def main() -> None:
         bench.update()
     from torch._dynamo.utils import counters
 
-    print(f"{args.method}, d = {args.hidden}, {args.fill} fill, threads {torch.get_num_threads()}: "
+    print(f"{args.method}, d = {args.hidden}, {args.fill} fill, {device}, threads {torch.get_num_threads()}: "
           f"compiled in {time.perf_counter() - t0:.0f} s, {counters['stats']['unique_graphs']} graphs")  # fmt: skip
     rows: dict[str, list[tuple[float, float]]] = {"eager": [], "compiled": []}
     for r in range(args.repeats):

@@ -37,6 +37,22 @@ def squashed_gaussian_distribution(mu: Tensor, log_std: Tensor) -> TransformedDi
     return TransformedDistribution(Normal(mu, log_std.exp()), [TanhTransform(cache_size=1)])
 
 
+@torch.compiler.disable
+def _draw_with(generator: torch.Generator, like: Tensor) -> Tensor:
+    # run eagerly under torch.compile, which cannot trace a draw from a Generator
+    return torch.randn(like.shape, generator=generator, device=like.device, dtype=like.dtype)
+
+
+def standard_normal(like: Tensor, generator: torch.Generator | None = None) -> Tensor:
+    """A standard normal draw of ``like``'s shape, device and dtype: from ``generator``, or
+    torch's global RNG when None (``randn_like`` in contiguous layout: the same numbers as
+    ``torch.randn(like.shape)``). Under ``torch.compile`` the global draw is traced and the
+    generator's runs eagerly, so a compiled loss draws exactly what the eager one draws."""
+    if generator is None:
+        return torch.randn_like(like, memory_format=torch.contiguous_format)
+    return _draw_with(generator, like)
+
+
 def squashed_gaussian_rsample(
     mu: Tensor,
     log_std: Tensor,
@@ -65,9 +81,7 @@ def squashed_gaussian_rsample(
         u = mu
         log_normal = -log_std - _LOG_SQRT_2PI
     else:
-        # randn_like without a generator: the same draw, and one that torch.compile can trace
-        # at a dynamic shape (benchmarks/compiled_losses.py)
-        eps = torch.randn_like(mu, memory_format=torch.contiguous_format) if generator is None else torch.randn(mu.shape, generator=generator, device=mu.device, dtype=mu.dtype)
+        eps = standard_normal(mu, generator)
         u = mu + log_std.exp() * eps
         log_normal = -0.5 * eps.square() - log_std - _LOG_SQRT_2PI
     log_prob = (log_normal - tanh_log_det_jacobian(u)).sum(dim=-1)

@@ -89,7 +89,7 @@ def _cached_relative_edges(obs: ReconObs, scale: float) -> RelativeEdges:
     version counter (through ``.data`` or a NumPy view) are not seen: replace the observation's
     tensors, or build a new observation, instead."""
     sources = (obs.uav, obs.poi, obs.obs_uav, obs.obs_poi)
-    if any(t.requires_grad for t in sources):
+    if torch.compiler.is_compiling() or any(t.requires_grad for t in sources):  # (compiled: no Python-side cache)
         return relative_edges(obs, obs.obs_uav, obs.uav, scale)
     key = (scale, *((id(t), t._version) for t in sources))
     cached = obs.__dict__.get("_relative_edges")
@@ -169,7 +169,8 @@ class HGATLayer(nn.Module):
         b, heads, n, hd = q.shape
         rows = b * n
         q_rows = q.transpose(1, 2).reshape(rows, heads, hd)
-        if edges.row.numel() == 0:
+        # (a data-dependent test that torch.compile cannot trace; the general path gives the same zeros)
+        if not torch.compiler.is_compiling() and edges.row.numel() == 0:
             return q.new_zeros(b, n, self.hidden)
         k = self.keys[index](edges.features).view(-1, heads, hd)
         v = self.values[index](edges.features).view(-1, heads, hd)
