@@ -35,7 +35,9 @@ this script. Both fill their replays (one after the other), then their updates a
 turns, the order alternating between repeats, each right after its own process's matmul
 reference: both revisions meet the same machine, and ``vs before`` is the median over repeats
 of the current update's time over the baseline's timed beside it (a change of a few percent
-shows there, where two runs minutes apart on a shared machine differ by more). ``--baseline
+shows there, where two runs minutes apart on a shared machine differ by more). Both run the
+same updates from the same seed, so a line after each pair says whether their parameters
+ended bit-identical (a change meant to compute the same thing should say "the same"). ``--baseline
 none`` measures the current code only, in this process. Each process
 imports the package before torch, as ``ehcama train`` does, so each gets the huge-page setting of
 its revision (``ehcama/__init__.py``; ``THP_MEM_ALLOC_ENABLE=0`` in the environment turns it off
@@ -48,6 +50,7 @@ for both, to time the code alone).
 from __future__ import annotations
 
 import argparse
+import hashlib
 import json
 import os
 import statistics
@@ -183,8 +186,10 @@ class Bench:
         t_matmul = _timed(lambda: self.a @ self.b, self.device)
         return _timed(self.update, self.device), t_matmul
 
-    def finish(self, t_update: list[float], t_matmul: list[float], flops: bool) -> dict[str, float]:
-        """The row of this measurement from its timings (one pair per repeat)."""
+    def finish(self, t_update: list[float], t_matmul: list[float], flops: bool) -> dict[str, Any]:
+        """The row of this measurement from its timings (one pair per repeat), with a digest of
+        the learner's parameters after all its updates (``params``, ``updates``): two revisions
+        that compute the same updates from the same seed end with the same digest."""
         t_floor = matmul_floor(self.update, self.device)
         total_flops = float("nan")
         if flops:
@@ -193,6 +198,9 @@ class Bench:
             with FlopCounterMode(display=False) as counter:
                 self.update()
             total_flops = counter.get_total_flops()
+        digest = hashlib.sha256()
+        for tensor in self.trainer.learner.state_dict().values():
+            digest.update(tensor.detach().cpu().contiguous().numpy().tobytes())
         self._tmp.cleanup()
         t_up = statistics.median(t_update)
         per_slot = self.t_collect / self.num_envs
@@ -207,11 +215,13 @@ class Bench:
             "ratio": self.ratio,
             "slots_per_s": 1 / (per_slot + self.ratio * t_up),
             "gflop_per_update": total_flops / 1e9,
+            "params": digest.hexdigest(),
+            "updates": self.trainer.updates,
         }
 
 
 def measure(method: str, hidden: int, fill: str, device: torch.device, repeats: int, flops: bool,
-            uavs: int = 20) -> dict[str, float]:  # fmt: skip
+            uavs: int = 20) -> dict[str, Any]:  # fmt: skip
     """Fill a fresh trainer's replay (or rollout) with whole episodes of ``fill`` and time its update."""
     bench = Bench(method, hidden, fill, device, uavs)
     timings = [bench.time_once() for _ in range(repeats)]
@@ -270,17 +280,16 @@ def serve(method: str, hidden: int, fill: str, device: torch.device, flops: bool
             return
 
 
-def interleaved(workers: list[Worker], repeats: int) -> tuple[list[dict[str, float]], list[float]]:
-    """Time the workers' updates in turns (the order alternating from one repeat to the next),
-    so that every revision meets the same machine; returns their rows and, per repeat, the
-    last worker's update time over the first's."""
-    times: list[list[float]] = [[] for _ in workers]
+def interleaved(before: Worker, after: Worker, repeats: int) -> tuple[dict[str, Any], dict[str, Any], list[float]]:
+    """Time the two workers' updates in turns (the order alternating from one repeat to the
+    next), so that both revisions meet the same machine; returns their rows and, per repeat, the
+    ``after`` update's time over the ``before`` one's."""
+    times: dict[Worker, list[float]] = {before: [], after: []}
     for r in range(repeats):
-        order = range(len(workers)) if r % 2 == 0 else reversed(range(len(workers)))
-        for k in order:
-            times[k].append(workers[k].send("go")[0])
-    rows = [worker.send("end") for worker in workers]
-    return rows, [b / a for a, b in zip(times[0], times[-1], strict=True)]
+        for worker in (before, after) if r % 2 == 0 else (after, before):
+            times[worker].append(worker.send("go")[0])
+    paired = [b / a for a, b in zip(times[before], times[after], strict=True)]
+    return before.send("end"), after.send("end"), paired
 
 
 def _extract(rev: str, into: Path) -> Path:
@@ -334,7 +343,7 @@ def main() -> None:
                         try:
                             for src in (baseline, ROOT / "src"):  # filled one after the other
                                 workers.append(Worker(src, args, method, hidden, fill))
-                            (before, after), paired = interleaved(workers, args.repeats)
+                            before, after, paired = interleaved(*workers, args.repeats)
                         finally:
                             for worker in workers:
                                 worker.close()
@@ -345,6 +354,9 @@ def main() -> None:
                               f"{r['update_ms']:>10.1f} {r['matmul_ms']:>10.1f} {r['update_over_matmul']:>10.2f} "
                               f"{r['floor_over_matmul']:>9.2f} "
                               f"{r['slots_per_s']:>8.0f} {r['gflop_per_update']:>10.2f} {versus:>10}", flush=True)  # fmt: skip
+                    if baseline is not None:
+                        same = "the same as" if before["params"] == after["params"] else "DIFFERENT from"
+                        print(f"  parameters after {after['updates']} updates from one seed: {same} {args.baseline}'s", flush=True)
 
 
 if __name__ == "__main__":

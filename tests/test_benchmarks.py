@@ -29,6 +29,8 @@ def test_update_benchmark_times_two_revisions_in_turns():
     before, after = rows
     assert len(before) == 14 and len(after) == 15  # only the current row has 'vs before'
     assert float(after[-1]) > 0 and float(after[8]) > 0  # the paired ratio, update ms
+    if subprocess.run(["git", "-C", str(ROOT), "diff", "--quiet", "HEAD", "--", "src"]).returncode == 0:
+        assert "from one seed: the same as HEAD's" in proc.stdout, proc.stdout  # the same code computes the same
 
 
 @pytest.mark.slow

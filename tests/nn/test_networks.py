@@ -471,12 +471,12 @@ def test_relative_pairs_are_the_observed_pairs_and_are_shared_until_the_observat
     critic = GraphEncoder(hidden=HIDDEN, relative=True, relative_scale=5.0)
     with torch.no_grad():
         out = actor(obs)
-        shared = obs.__dict__["_relative_edges"][1]
+        shared = obs.__dict__["_relative_edges"][-1]
         critic(obs)
-        assert obs.__dict__["_relative_edges"][1] is shared  # one computation for every network
+        assert obs.__dict__["_relative_edges"][-1] is shared  # one computation for every network
         obs.uav[0, 0, :2] += 0.05  # an in-place change of the observation: computed again
         moved = actor(obs)
-        assert obs.__dict__["_relative_edges"][1] is not shared
+        assert obs.__dict__["_relative_edges"][-1] is not shared
         fresh = ReconObs(obs.uav.clone(), obs.poi, obs.obs_uav, obs.obs_poi, obs.comm)
         assert torch.equal(moved, actor(fresh)) and not torch.equal(moved, out)
 

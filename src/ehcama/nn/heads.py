@@ -242,7 +242,7 @@ def gaussian_exploration(
     Returns:
         Noisy actions, same shape, clipped to [-1, 1].
     """
-    eps = torch.randn(action.shape, generator=generator, device=action.device, dtype=action.dtype)
+    eps = standard_normal(action, generator)
     return (action + std * eps).clamp(-1.0, 1.0)
 
 

@@ -83,20 +83,20 @@ def relative_edges(obs: ReconObs, obs_uav: Tensor, uav: Tensor, scale: float) ->
 
 def _cached_relative_edges(obs: ReconObs, scale: float) -> RelativeEdges:
     """:func:`relative_edges` of ``obs``'s own graph, computed once per observation for all the
-    networks that encode it (actor and critics, their targets): kept on the observation, keyed
-    on the identity and in-place version of every tensor it reads, and never for tensors that
-    require grad (the result would tie one autograd graph to the next). Writes that bypass the
-    version counter (through ``.data`` or a NumPy view) are not seen: replace the observation's
-    tensors, or build a new observation, instead."""
+    networks that encode it (actor and critics, their targets): kept on the observation with
+    the tensors it read and their in-place versions (a field replaced or written in place
+    computes it again), and never for tensors that require grad (the result would tie one
+    autograd graph to the next). Writes that bypass the version counter (through ``.data`` or a
+    NumPy view) are not seen: replace the observation's tensors, or build a new observation."""
     sources = (obs.uav, obs.poi, obs.obs_uav, obs.obs_poi)
     if torch.compiler.is_compiling() or any(t.requires_grad for t in sources):  # (compiled: no Python-side cache)
         return relative_edges(obs, obs.obs_uav, obs.uav, scale)
-    key = (scale, *((id(t), t._version) for t in sources))
+    versions = (scale, *(t._version for t in sources))
     cached = obs.__dict__.get("_relative_edges")
-    if cached is not None and cached[0] == key:
-        return cached[1]
+    if cached is not None and cached[1] == versions and all(a is b for a, b in zip(cached[0], sources, strict=True)):
+        return cached[2]
     edges = relative_edges(obs, obs.obs_uav, obs.uav, scale)
-    obs.__dict__["_relative_edges"] = (key, edges)
+    obs.__dict__["_relative_edges"] = (sources, versions, edges)
     return edges
 
 
