@@ -238,14 +238,33 @@ def test_empty_poi_rows_are_finite(num_pois: int, relative: bool) -> None:
         assert poi.grad[0, 3].abs().max() > 0
 
 
-def _naive_attention(q: Tensor, k: Tensor, v: Tensor, attn_mask: Tensor) -> Tensor:
-    """Textbook masked attention: NaN on a fully masked row (as SDPA gives on older torch)."""
-    scores = (q @ k.transpose(-2, -1) / math.sqrt(q.shape[-1])).masked_fill(~attn_mask, -math.inf)
-    return torch.softmax(scores, dim=-1) @ v
+def test_dense_attention_is_masked_attention_with_empty_rows_zeroed() -> None:
+    """The written-out attention of a shared group equals torch's masked SDPA on every query
+    with a neighbour (up to rounding), is exactly zero on a query without one, and gives
+    finite gradients there (a fully masked row of the textbook softmax would be NaN)."""
+    from ehcama.nn.hgat import attention_mask
+
+    torch.manual_seed(0)
+    layer = HGATLayer(8, [8], 8, heads=2)
+    x, e = torch.randn(2, 3, 8, requires_grad=True), torch.randn(2, 5, 8, requires_grad=True)
+    mask = torch.rand(2, 3, 5, generator=torch.Generator().manual_seed(1)) < 0.5
+    mask[0, 1] = False  # a query that sees nothing
+    mask[1, 2] = True
+    q = layer._split_heads(layer.query(x))
+    out = layer._aggregate(q, e, attention_mask(mask, 2), 0)
+    k, v = layer._split_heads(layer.keys[0](e)), layer._split_heads(layer.values[0](e))
+    has = mask.any(-1)
+    reference = torch.nn.functional.scaled_dot_product_attention(q, k, v, attn_mask=(mask | ~has[..., None]).unsqueeze(1))
+    reference = reference.transpose(1, 2).reshape(2, 3, 8)
+    torch.testing.assert_close(out[has], reference[has])
+    assert torch.equal(out[0, 1], torch.zeros(8))
+    out.square().sum().backward()
+    assert torch.isfinite(x.grad).all() and torch.isfinite(e.grad).all()
+    for name, p in layer.named_parameters():
+        assert p.grad is None or torch.isfinite(p.grad).all(), name
 
 
-def test_empty_rows_survive_a_nan_backend(monkeypatch: pytest.MonkeyPatch) -> None:
-    monkeypatch.setattr(torch.nn.functional, "scaled_dot_product_attention", _naive_attention)
+def test_empty_rows_give_finite_encodings_and_gradients() -> None:
     torch.manual_seed(0)
     encoder = GraphEncoder(hidden=HIDDEN)
     obs = random_obs(2, 5, 6, seed=2)
@@ -479,6 +498,78 @@ def test_relative_pairs_are_the_observed_pairs_and_are_shared_until_the_observat
         assert obs.__dict__["_relative_edges"][-1] is not shared
         fresh = ReconObs(obs.uav.clone(), obs.poi, obs.obs_uav, obs.obs_poi, obs.comm)
         assert torch.equal(moved, actor(fresh)) and not torch.equal(moved, out)
+
+
+@pytest.mark.parametrize("relative", [True, False])
+def test_prepared_masks_are_shared_until_the_mask_changes(relative: bool) -> None:
+    """Each mask the attention reads as a whole (the communication graph; the observation
+    graph too with absolute positions) is prepared once per observation for every network,
+    and again after an in-place change."""
+    obs = random_obs(3, 7, 9, seed=4)
+    torch.manual_seed(0)
+    actor, critic = GraphEncoder(hidden=HIDDEN, relative=relative), GraphEncoder(hidden=HIDDEN, relative=relative)
+    fields = ["comm"] if relative else ["comm", "obs_uav", "obs_poi"]
+    with torch.no_grad():
+        out = actor(obs)
+        prepared = {f: obs.__dict__[f"_attention_mask_{f}"][-1] for f in fields}
+        critic(obs)
+        for f in fields:
+            assert obs.__dict__[f"_attention_mask_{f}"][-1] is prepared[f]
+        obs.comm[0, 0, 1] = ~obs.comm[0, 0, 1]  # in place: prepared again, the others kept
+        obs.comm[0, 1, 0] = ~obs.comm[0, 1, 0]
+        changed = actor(obs)
+        assert obs.__dict__["_attention_mask_comm"][-1] is not prepared["comm"]
+        for f in fields[1:]:
+            assert obs.__dict__[f"_attention_mask_{f}"][-1] is prepared[f]
+        fresh = ReconObs(obs.uav, obs.poi, obs.obs_uav, obs.obs_poi, obs.comm.clone())
+        assert torch.equal(changed, actor(fresh)) and not torch.equal(changed, out)
+
+
+@pytest.mark.parametrize("core", ["gru", "linear", "per-agent"])
+def test_core_prefix_then_rest_is_the_step_on_the_concatenation(core: str) -> None:
+    """A critic's step split at its action (the observation's part once, each action's part
+    after it) equals the step on the concatenated input, values and gradients, up to rounding."""
+    from ehcama.nn import RecurrentCore
+
+    torch.manual_seed(0)
+    num_agents = 3 if core == "per-agent" else None
+    net = RecurrentCore(10, 6, recurrent=core == "gru", num_agents=num_agents)
+    x = torch.randn(4, 3, 7, dtype=torch.float64, requires_grad=True)
+    rest = torch.randn(4, 3, 3, dtype=torch.float64, requires_grad=True)
+    h = torch.randn(4, 3, net.hidden_size, dtype=torch.float64)
+    net = net.double()
+    out, h_new = net(torch.cat([x, rest], -1), h)
+    split_out, split_h = net.from_prefix(net.prefix(x, h), rest, h)
+    torch.testing.assert_close(split_out, out)
+    torch.testing.assert_close(split_h, h_new)
+    g = torch.randn_like(out)
+    want = torch.autograd.grad(out, [x, rest, *net.parameters()], g)
+    got = torch.autograd.grad(split_out, [x, rest, *net.parameters()], g)
+    for a, b in zip(got, want, strict=True):
+        torch.testing.assert_close(a, b)
+
+
+def test_narrow_input_linear_is_linear() -> None:
+    """The entity and action encoders' layer: nn.Linear's values and gradients (its weight
+    gradient summed the other way round), the same parameters and state dict."""
+    from ehcama.nn.per_agent import NarrowInputLinear, linear
+
+    assert isinstance(linear(2, 64), NarrowInputLinear) and type(linear(64, 64)) is torch.nn.Linear
+    torch.manual_seed(0)
+    narrow = NarrowInputLinear(3, 16).double()
+    plain = torch.nn.Linear(3, 16).double()
+    plain.load_state_dict(narrow.state_dict())
+    x = torch.randn(5, 7, 3, dtype=torch.float64, requires_grad=True)
+    g = torch.randn(5, 7, 16, dtype=torch.float64)
+    torch.testing.assert_close(narrow(x), plain(x))
+    got = torch.autograd.grad(narrow(x), [x, narrow.weight, narrow.bias], g)
+    want = torch.autograd.grad(plain(x), [x, plain.weight, plain.bias], g)
+    for a, b in zip(got, want, strict=True):
+        torch.testing.assert_close(a, b)
+    with torch.no_grad():  # an input without grad: only the parameters' gradients
+        x2 = x.detach()
+    (gw,) = torch.autograd.grad(narrow(x2), [narrow.weight], g)
+    torch.testing.assert_close(gw, want[1])
 
 
 def test_log_std_bounds_clamp_and_tanh():

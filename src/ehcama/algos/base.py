@@ -21,6 +21,7 @@ from ehcama.buffer import ReplayBatch
 from ehcama.config import TrainConfig
 from ehcama.envs.obs import ReconObs
 from ehcama.nn import Actor, build_actor, build_critic
+from ehcama.nn.core import CorePrefix
 
 Hidden = dict[str, Tensor]
 ACT_DIM = 2
@@ -150,28 +151,29 @@ class Learner(nn.Module):
         ``action`` (one critic: just its value)."""
         return q_min(self.target_critics, obs, action, hidden, self.critic_extra(action))
 
-    def critic_loss(self, batch: ReplayBatch, y: Tensor) -> tuple[Tensor, list[Tensor], list[Tensor]]:
+    def critic_loss(self, batch: ReplayBatch, y: Tensor) -> tuple[Tensor, list[Tensor], list[CorePrefix]]:
         """Sum over the critics of the mean over UAVs and timeslots of ``(y - Q_c(o, a, h))^2``
         at the stored (joint) actions.
 
         Returns:
-            ``(loss, [Q_c (b, N)], [encoder features of each critic])``; the features serve
-            :meth:`policy_q` when the encoder does not see actions.
+            ``(loss, [Q_c (b, N)], [each critic's action-independent part, Critic.prefix])``;
+            the prefixes serve :meth:`policy_q` when the encoder does not see actions.
         """
         h, extra = batch.hidden, self.critic_extra(batch.action)
-        features = [critic.encoder(batch.obs, extra) for critic in self.critics]
+        prefixes = [critic.prefix(critic.encoder(batch.obs, extra), h[f"critic{i + 1}"]) for i, critic in enumerate(self.critics)]
         qs = [
-            critic.from_features(f, batch.action, h[f"critic{i + 1}"])[0]
-            for i, (critic, f) in enumerate(zip(self.critics, features, strict=True))
+            critic.from_prefix(p, batch.action, h[f"critic{i + 1}"])[0]
+            for i, (critic, p) in enumerate(zip(self.critics, prefixes, strict=True))
         ]
-        return torch.stack([(q - y).square().mean() for q in qs]).sum(), qs, features
+        return torch.stack([(q - y).square().mean() for q in qs]).sum(), qs, prefixes
 
-    def policy_q(self, batch: ReplayBatch, action: Tensor, features: list[Tensor]) -> Tensor:
+    def policy_q(self, batch: ReplayBatch, action: Tensor, prefixes: list[CorePrefix]) -> Tensor:
         """``min_c Q_c(o, a, h)`` at the current policy's actions ``action (b, N, A)``, the critics
         frozen: the actor loss reaches the critics' action input only.
 
-        Without action inputs to the encoder, the critic loss's ``features`` are reused
-        (detached). A critic that sees the observed UAVs' actions (HAMA) re-encodes the
+        Without action inputs to the encoder, the critic loss's ``prefixes`` (the encoded
+        observation, its share of the core's input transform and the hidden gates) are reused,
+        detached. A critic that sees the observed UAVs' actions (HAMA) re-encodes the
         observation with the current policy's actions of all UAVs, detached there: the gradient
         flows into each UAV's own action through the critic's action encoder, the only way its
         own action enters its critic (the encoder gives the observed UAVs' actions to their
@@ -183,10 +185,11 @@ class Learner(nn.Module):
         with frozen(self.critics):
             if self.spec.critic_sees_actions:
                 extra = action.detach()
-                features = [critic.encoder(batch.obs, extra) for critic in self.critics]
+                prefixes = [critic.prefix(critic.encoder(batch.obs, extra), h[f"critic{i + 1}"])
+                            for i, critic in enumerate(self.critics)]  # fmt: skip
             qs = [
-                critic.from_features(f.detach(), action, h[f"critic{i + 1}"])[0]
-                for i, (critic, f) in enumerate(zip(self.critics, features, strict=True))
+                critic.from_prefix(p.detach(), action, h[f"critic{i + 1}"])[0]
+                for i, (critic, p) in enumerate(zip(self.critics, prefixes, strict=True))
             ]
         return torch.stack(qs).amin(0)
 

@@ -50,8 +50,8 @@ class DeterministicLearner(Learner):
 
     def losses(self, batch: ReplayBatch, generator: torch.Generator | None) -> tuple[dict[str, Tensor], dict[str, Tensor]]:
         y = self.critic_target(batch)
-        critic_loss, qs, features = self.critic_loss(batch, y)
+        critic_loss, qs, prefixes = self.critic_loss(batch, y)
         action = self.actor.act(batch.obs, batch.hidden["actor"])[0]
-        actor_loss = -self.policy_q(batch, action, features).mean()
+        actor_loss = -self.policy_q(batch, action, prefixes).mean()
         stats = {"q": qs[0].detach().mean(), "target": y.mean()}
         return {"critic": critic_loss, "actor": actor_loss}, stats

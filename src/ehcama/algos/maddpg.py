@@ -28,6 +28,7 @@ from ehcama.algos.ddpg import DeterministicLearner
 from ehcama.algos.registry import MethodSpec
 from ehcama.buffer import ReplayBatch
 from ehcama.config import TrainConfig
+from ehcama.nn.core import CorePrefix
 from ehcama.nn.per_agent import PerAgentParams
 
 
@@ -70,6 +71,6 @@ class MADDPGLearner(DeterministicLearner):
         return {"actor": [PerAgentParams(self.actor.parameters(), n)],
                 "critic": [PerAgentParams(critic.parameters(), n) for critic in self.critics]}  # fmt: skip
 
-    def policy_q(self, batch: ReplayBatch, action: Tensor, features: list[Tensor]) -> Tensor:
+    def policy_q(self, batch: ReplayBatch, action: Tensor, prefixes: list[CorePrefix]) -> Tensor:
         """``Q_i(o, a_1, .., mu_i(o_i), .., a_N)`` for every UAV i, ``(b, N)``, critics frozen."""
-        return super().policy_q(batch, policy_joint_actions(batch.action, action), features)
+        return super().policy_q(batch, policy_joint_actions(batch.action, action), prefixes)

@@ -64,10 +64,10 @@ class MaxEntropyLearner(Learner):
 
     def losses(self, batch: ReplayBatch, generator: torch.Generator | None) -> tuple[dict[str, Tensor], dict[str, Tensor]]:
         y = self.critic_target(batch, generator)
-        critic_loss, qs, features = self.critic_loss(batch, y)
+        critic_loss, qs, prefixes = self.critic_loss(batch, y)
         action, logp, _ = self.actor.act(batch.obs, batch.hidden["actor"], generator=generator)
         assert logp is not None
-        actor_loss = (self.alpha * logp - self.policy_q(batch, action, features)).mean()
+        actor_loss = (self.alpha * logp - self.policy_q(batch, action, prefixes)).mean()
         losses = {"critic": critic_loss, "actor": actor_loss}
         if self.adaptive:
             losses["alpha"] = -(self.log_alpha * (logp.detach() + self.target_entropy)).mean()

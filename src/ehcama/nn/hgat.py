@@ -7,8 +7,9 @@ UAVs (and their adjacencies).
 
 from __future__ import annotations
 
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass
+from typing import TypeVar
 
 import torch
 import torch.nn.functional as F
@@ -16,6 +17,8 @@ from torch import Tensor, nn
 
 from ehcama.envs.obs import ReconObs
 from ehcama.nn.per_agent import linear
+
+T = TypeVar("T")
 
 
 @dataclass
@@ -81,23 +84,61 @@ def relative_edges(obs: ReconObs, obs_uav: Tensor, uav: Tensor, scale: float) ->
     return RelativeEdges(near_uav, rows, rel_poi, poi_rows)
 
 
-def _cached_relative_edges(obs: ReconObs, scale: float) -> RelativeEdges:
-    """:func:`relative_edges` of ``obs``'s own graph, computed once per observation for all the
-    networks that encode it (actor and critics, their targets): kept on the observation with
-    the tensors it read and their in-place versions (a field replaced or written in place
-    computes it again), and never for tensors that require grad (the result would tie one
-    autograd graph to the next). Writes that bypass the version counter (through ``.data`` or a
-    NumPy view) are not seen: replace the observation's tensors, or build a new observation."""
-    sources = (obs.uav, obs.poi, obs.obs_uav, obs.obs_poi)
+@dataclass
+class AttentionMask:
+    """A boolean mask ``(B, N, M)`` prepared for the attention of :class:`HGATLayer` over a
+    group shared by all queries (:func:`attention_mask`).
+
+    Attributes:
+        bias: ``(B * heads, N, M)`` added to the scores: 0 where query i attends to entity j,
+            ``-inf`` elsewhere. A query without any neighbour attends to every entity (finite
+            softmax, finite gradient) and is zeroed by ``has_neighbour``.
+        has_neighbour: ``(B, N, 1)`` bool, whether the query's mask row has a True entry.
+    """
+
+    bias: Tensor
+    has_neighbour: Tensor
+
+
+def attention_mask(mask: Tensor, heads: int, dtype: torch.dtype = torch.float32) -> AttentionMask:
+    """:class:`AttentionMask` of ``mask (B, N, M)`` for ``heads`` attention heads."""
+    b, n, m = mask.shape
+    has_neighbour = mask.any(dim=-1, keepdim=True)
+    blocked = ~(mask | ~has_neighbour)
+    bias = torch.zeros(b, 1, n, m, dtype=dtype, device=mask.device).masked_fill_(blocked.unsqueeze(1), float("-inf"))
+    return AttentionMask(bias.expand(b, heads, n, m).reshape(b * heads, n, m), has_neighbour)
+
+
+def _cached(obs: ReconObs, name: str, sources: tuple[Tensor, ...], key: tuple[object, ...], compute: Callable[[], T]) -> T:
+    """``compute()``, computed once per observation for all the networks that read it (actor
+    and critics, their targets): kept on the observation under ``name`` with the tensors it
+    read (``sources``) and their in-place versions, plus ``key`` (a field replaced or written in
+    place, or another key, computes it again), and never for tensors that require grad (the
+    result would tie one autograd graph to the next). Writes that bypass the version counter
+    (through ``.data`` or a NumPy view) are not seen: replace the observation's tensors, or
+    build a new observation."""
     if torch.compiler.is_compiling() or any(t.requires_grad for t in sources):  # (compiled: no Python-side cache)
-        return relative_edges(obs, obs.obs_uav, obs.uav, scale)
-    versions = (scale, *(t._version for t in sources))
-    cached = obs.__dict__.get("_relative_edges")
+        return compute()
+    versions = (*key, *(t._version for t in sources))
+    cached = obs.__dict__.get(name)
     if cached is not None and cached[1] == versions and all(a is b for a, b in zip(cached[0], sources, strict=True)):
-        return cached[2]
-    edges = relative_edges(obs, obs.obs_uav, obs.uav, scale)
-    obs.__dict__["_relative_edges"] = (sources, versions, edges)
-    return edges
+        return cached[2]  # type: ignore[no-any-return]
+    value = compute()
+    obs.__dict__[name] = (sources, versions, value)
+    return value
+
+
+def _cached_relative_edges(obs: ReconObs, scale: float) -> RelativeEdges:
+    """:func:`relative_edges` of ``obs``'s own graph, once per observation (:func:`_cached`)."""
+    sources = (obs.uav, obs.poi, obs.obs_uav, obs.obs_poi)
+    return _cached(obs, "_relative_edges", sources, (scale,), lambda: relative_edges(obs, obs.obs_uav, obs.uav, scale))
+
+
+def _cached_attention_mask(obs: ReconObs, field: str, heads: int, dtype: torch.dtype) -> AttentionMask:
+    """:func:`attention_mask` of the observation's mask ``field`` (``comm``, ``obs_uav`` or
+    ``obs_poi``), once per observation (:func:`_cached`)."""
+    mask = getattr(obs, field)
+    return _cached(obs, f"_attention_mask_{field}", (mask,), (heads, dtype), lambda: attention_mask(mask, heads, dtype))
 
 
 class HGATLayer(nn.Module):
@@ -144,20 +185,24 @@ class HGATLayer(nn.Module):
         b, m, _ = x.shape
         return x.view(b, m, self.heads, self.head_dim).transpose(1, 2)
 
-    def _aggregate(self, q: Tensor, group: Tensor, mask: Tensor, index: int) -> Tensor:
+    def _aggregate(self, q: Tensor, group: Tensor, mask: AttentionMask, index: int) -> Tensor:
         """Masked attention of the queries over one group shared by all queries:
-        ``group (B, M, d)``, ``mask (B, N, M)``. Returns ``(B, N, hidden)``."""
-        b, heads, n, _ = q.shape
-        if group.shape[1] == 0:  # an empty group (e.g. zero PoIs): nothing to attend to
+        ``group (B, M, d)``, ``mask`` prepared from ``(B, N, M)``. Returns ``(B, N, hidden)``.
+
+        Written out (a batched product with the mask's additive bias, softmax, a batched
+        product) rather than ``scaled_dot_product_attention``, whose CPU kernel took 1.5-2.5x
+        as long forward and backward at the communication layer's sizes (128 x 20 queries of
+        4 heads over 20 UAVs). Equal to it up to rounding.
+        """
+        b, heads, n, hd = q.shape
+        m = group.shape[1]
+        if m == 0:  # an empty group (e.g. zero PoIs): nothing to attend to
             return q.new_zeros(b, n, self.hidden)
-        k = self._split_heads(self.keys[index](group))
-        v = self._split_heads(self.values[index](group))
-        has_neighbour = mask.any(dim=-1, keepdim=True)  # (B, N, 1)
-        # Empty rows attend to every entity (finite softmax, finite gradient) and are zeroed below.
-        safe_mask = mask | ~has_neighbour
-        attended = F.scaled_dot_product_attention(q, k, v, attn_mask=safe_mask.unsqueeze(1))
-        attended = attended.transpose(1, 2).reshape(b, n, self.hidden)
-        return torch.where(has_neighbour, attended, torch.zeros_like(attended))
+        k = self.keys[index](group).view(b, m, heads, hd).transpose(1, 2).reshape(b * heads, m, hd)
+        v = self.values[index](group).view(b, m, heads, hd).transpose(1, 2).reshape(b * heads, m, hd)
+        scores = torch.baddbmm(mask.bias, q.reshape(b * heads, n, hd), k.transpose(1, 2), alpha=hd**-0.5)
+        attended = torch.bmm(scores.softmax(dim=-1), v).view(b, heads, n, hd).transpose(1, 2).reshape(b, n, self.hidden)
+        return torch.where(mask.has_neighbour, attended, torch.zeros_like(attended))
 
     def _aggregate_edges(self, q: Tensor, edges: EdgeGroup, index: int) -> Tensor:
         """Attention over an edge list: each edge carries its own (pairwise) features.
@@ -185,7 +230,7 @@ class HGATLayer(nn.Module):
         return out.view(b, n, self.hidden)
 
     def forward(
-        self, query: Tensor, groups: Sequence[Tensor | EdgeGroup], masks: Sequence[Tensor | None]
+        self, query: Tensor, groups: Sequence[Tensor | EdgeGroup], masks: Sequence[Tensor | AttentionMask | None]
     ) -> Tensor:
         """Attend from every query entity over its neighbours in each group.
 
@@ -193,8 +238,9 @@ class HGATLayer(nn.Module):
             query: ``(B, N, q)`` features of the query entities.
             groups: One per group: a ``(B, M_l, d_l)`` tensor of entities shared by all queries,
                 or an :class:`EdgeGroup` (an edge list with pairwise features).
-            masks: One ``(B, N, M_l)`` bool tensor per shared group (True = i attends to j);
-                None for an edge group (its edges are the mask).
+            masks: One ``(B, N, M_l)`` bool tensor per shared group (True = i attends to j), or
+                its :func:`attention_mask` for this layer's heads; None for an edge group (its
+                edges are the mask).
 
         Returns:
             ``(B, N, hidden)`` new embeddings of the query entities.
@@ -221,10 +267,17 @@ class HGATLayer(nn.Module):
             assert group.dim() == 3 and group.shape[0] == b and group.shape[-1] == dim, (
                 f"HGATLayer: group {index} must be ({b}, M, {dim}), got {tuple(group.shape)}"
             )
-            assert mask is not None and mask.dtype == torch.bool and tuple(mask.shape) == (b, n, group.shape[1]), (
-                f"HGATLayer: mask {index} must be bool ({b}, {n}, {group.shape[1]}), "
-                f"got {None if mask is None else (mask.dtype, tuple(mask.shape))}"
-            )
+            if isinstance(mask, AttentionMask):
+                assert tuple(mask.bias.shape) == (b * self.heads, n, group.shape[1]), (
+                    f"HGATLayer: prepared mask {index} must be for ({b}, {n}, {group.shape[1]}) and {self.heads} heads, "
+                    f"got a bias of {tuple(mask.bias.shape)}"
+                )
+            else:
+                assert mask is not None and mask.dtype == torch.bool and tuple(mask.shape) == (b, n, group.shape[1]), (
+                    f"HGATLayer: mask {index} must be bool ({b}, {n}, {group.shape[1]}), "
+                    f"got {None if mask is None else (mask.dtype, tuple(mask.shape))}"
+                )
+                mask = attention_mask(mask, self.heads, q.dtype)
             parts.append(self._aggregate(q, group, mask, index))
         return F.relu(self.out(torch.cat(parts, dim=-1)))
 
@@ -270,10 +323,10 @@ class GraphEncoder(nn.Module):
         self.uav_dim = uav_dim
         self.poi_dim = poi_dim
         self.communication = communication
-        self.uav_encoder = nn.Sequential(nn.Linear(uav_dim, hidden), nn.ReLU())
-        self.poi_encoder = nn.Sequential(nn.Linear(poi_dim, hidden), nn.ReLU())
+        self.uav_encoder = nn.Sequential(linear(uav_dim, hidden), nn.ReLU())
+        self.poi_encoder = nn.Sequential(linear(poi_dim, hidden), nn.ReLU())
         # relative mode: the observed UAVs and PoIs get their own (pairwise) encoders
-        self.neighbour_encoder = nn.Sequential(nn.Linear(uav_dim, hidden), nn.ReLU()) if relative else None
+        self.neighbour_encoder = nn.Sequential(linear(uav_dim, hidden), nn.ReLU()) if relative else None
         self.observe = HGATLayer(hidden, [hidden, hidden], hidden, heads)
         self.communicate = HGATLayer(hidden, [hidden], hidden, heads) if communication else None
         self.out_dim = 2 * hidden if communication else hidden
@@ -322,10 +375,16 @@ class GraphEncoder(nn.Module):
         else:
             e_poi = self.poi_encoder(obs.poi)
             e_near = e_uav if uav_extra is None else self.uav_encoder(uav)
-            observed = self.observe(e_uav, [e_near, e_poi], [obs_uav, obs.obs_poi])
+            heads, dtype = self.observe.heads, e_uav.dtype
+            # the observation's own masks are prepared once for every network (the one without
+            # self-edges of an action-seeing critic is the encoder's own)
+            near_mask = _cached_attention_mask(obs, "obs_uav", heads, dtype) if uav_extra is None else obs_uav
+            poi_mask = _cached_attention_mask(obs, "obs_poi", heads, dtype)
+            observed = self.observe(e_uav, [e_near, e_poi], [near_mask, poi_mask])
         if self.communicate is None:
             return observed
-        communicated = self.communicate(observed, [observed], [obs.comm])
+        comm_mask = _cached_attention_mask(obs, "comm", self.communicate.heads, observed.dtype)
+        communicated = self.communicate(observed, [observed], [comm_mask])
         return torch.cat([observed, communicated], dim=-1)
 
 

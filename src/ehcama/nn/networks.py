@@ -15,7 +15,7 @@ import torch
 from torch import Tensor, nn
 
 from ehcama.envs.obs import ReconObs
-from ehcama.nn.core import RecurrentCore
+from ehcama.nn.core import CorePrefix, RecurrentCore
 from ehcama.nn.heads import (
     DeterministicHead,
     LogStdBound,
@@ -253,21 +253,30 @@ class Critic(nn.Module):
         return self.from_features(self.encoder(obs, uav_extra), action, h)
 
     def from_features(self, features: Tensor, action: Tensor, h: Tensor) -> tuple[Tensor, Tensor]:
-        """Q-values from precomputed encoder features ``(B, N, encoder.out_dim)``.
+        """Q-values from precomputed encoder features ``(B, N, encoder.out_dim)``."""
+        return self.from_prefix(self.prefix(features, h), action, h)
 
-        The observation part of the critic does not depend on the action, so a learner that
-        evaluates several actions on one observation (the critic loss on the stored action and
-        the actor loss on the policy's action) encodes the observation once.
+    def prefix(self, features: Tensor, h: Tensor) -> CorePrefix:
+        """The action-independent part of the critic's step: the core's share of the encoder
+        ``features`` and of the hidden state ``h`` (:meth:`RecurrentCore.prefix`).
+
+        A learner that evaluates several actions on one observation (the critic loss on the
+        stored action, the actor loss on the policy's) encodes the observation and transforms
+        its features once: each further action costs the action encoder, its share of the
+        core's input transform (a third of it at the paper's sizes) and the gates.
         """
-        b, n = features.shape[:2]
+        return self.core.prefix(features, h)
+
+    def from_prefix(self, prefix: CorePrefix, action: Tensor, h: Tensor) -> tuple[Tensor, Tensor]:
+        """``(q (B, N), h_new)`` at ``action`` from :meth:`prefix`'s result for this observation."""
+        b, n = h.shape[:2]
         if self.centralised:
             action = self._joint_action(action, b, n)
         else:
             assert action.shape == (b, n, self.action_dim), (
                 f"Critic: action must be ({b}, {n}, {self.action_dim}), got {tuple(action.shape)}"
             )
-        x = torch.cat([features, self.action_encoder(action)], dim=-1)
-        out, h_new = self.core(x, h)
+        out, h_new = self.core.from_prefix(prefix, self.action_encoder(action), h)
         return self.q(out), h_new
 
     def _joint_action(self, action: Tensor, b: int, n: int) -> Tensor:
