@@ -549,28 +549,6 @@ def test_core_prefix_then_rest_is_the_step_on_the_concatenation(core: str) -> No
         torch.testing.assert_close(a, b)
 
 
-def test_narrow_input_linear_is_linear() -> None:
-    """The entity and action encoders' layer: nn.Linear's values and gradients (its weight
-    gradient summed the other way round), the same parameters and state dict."""
-    from ehcama.nn.per_agent import NarrowInputLinear, linear
-
-    assert isinstance(linear(2, 64), NarrowInputLinear) and type(linear(64, 64)) is torch.nn.Linear
-    torch.manual_seed(0)
-    narrow = NarrowInputLinear(3, 16).double()
-    plain = torch.nn.Linear(3, 16).double()
-    plain.load_state_dict(narrow.state_dict())
-    x = torch.randn(5, 7, 3, dtype=torch.float64, requires_grad=True)
-    g = torch.randn(5, 7, 16, dtype=torch.float64)
-    torch.testing.assert_close(narrow(x), plain(x))
-    got = torch.autograd.grad(narrow(x), [x, narrow.weight, narrow.bias], g)
-    want = torch.autograd.grad(plain(x), [x, plain.weight, plain.bias], g)
-    for a, b in zip(got, want, strict=True):
-        torch.testing.assert_close(a, b)
-    with torch.no_grad():  # an input without grad: only the parameters' gradients
-        x2 = x.detach()
-    (gw,) = torch.autograd.grad(narrow(x2), [narrow.weight], g)
-    torch.testing.assert_close(gw, want[1])
-
 
 def test_log_std_bounds_clamp_and_tanh():
     from ehcama.nn import SquashedGaussianHead

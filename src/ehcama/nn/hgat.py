@@ -190,9 +190,10 @@ class HGATLayer(nn.Module):
         ``group (B, M, d)``, ``mask`` prepared from ``(B, N, M)``. Returns ``(B, N, hidden)``.
 
         Written out (a batched product with the mask's additive bias, softmax, a batched
-        product) rather than ``scaled_dot_product_attention``, whose CPU kernel took 1.5-2.5x
-        as long forward and backward at the communication layer's sizes (128 x 20 queries of
-        4 heads over 20 UAVs). Equal to it up to rounding.
+        product) rather than ``scaled_dot_product_attention``, whose CPU kernel took 1.3-2.8x
+        as long as these three forward and 1.3-2.2x forward and backward at the communication
+        layer's sizes (128 x 20 queries of 4 heads over 20 UAVs, one thread, three runs).
+        Equal to it up to rounding.
         """
         b, heads, n, hd = q.shape
         m = group.shape[1]
@@ -323,10 +324,10 @@ class GraphEncoder(nn.Module):
         self.uav_dim = uav_dim
         self.poi_dim = poi_dim
         self.communication = communication
-        self.uav_encoder = nn.Sequential(linear(uav_dim, hidden), nn.ReLU())
-        self.poi_encoder = nn.Sequential(linear(poi_dim, hidden), nn.ReLU())
+        self.uav_encoder = nn.Sequential(nn.Linear(uav_dim, hidden), nn.ReLU())
+        self.poi_encoder = nn.Sequential(nn.Linear(poi_dim, hidden), nn.ReLU())
         # relative mode: the observed UAVs and PoIs get their own (pairwise) encoders
-        self.neighbour_encoder = nn.Sequential(linear(uav_dim, hidden), nn.ReLU()) if relative else None
+        self.neighbour_encoder = nn.Sequential(nn.Linear(uav_dim, hidden), nn.ReLU()) if relative else None
         self.observe = HGATLayer(hidden, [hidden, hidden], hidden, heads)
         self.communicate = HGATLayer(hidden, [hidden], hidden, heads) if communication else None
         self.out_dim = 2 * hidden if communication else hidden

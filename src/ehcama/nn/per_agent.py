@@ -10,7 +10,6 @@ from __future__ import annotations
 
 import math
 from collections.abc import Iterable
-from typing import Any
 
 import torch
 from torch import Tensor, nn
@@ -96,49 +95,8 @@ def clip_grad_norm_per_agent_(params: PerAgentParams, max_norm: float) -> Tensor
     return norms
 
 
-class _NarrowInputLinear(torch.autograd.Function):
-    """``F.linear`` whose weight gradient is computed as ``(x^T g)^T`` instead of ``g^T x``.
-
-    Written by hand because autograd's ``g^T x`` puts the few input features on the product's
-    column axis, where the CPU BLAS is slow: for a (6,400 x 2) input and 64 outputs, 0.50 ms
-    against 0.09 ms for the same sums the other way round (one thread). Equal up to rounding.
-    """
-
-    @staticmethod
-    def forward(x: Tensor, weight: Tensor, bias: Tensor | None) -> Tensor:
-        return torch.nn.functional.linear(x, weight, bias)
-
-    @staticmethod
-    def setup_context(ctx: Any, inputs: tuple[Tensor, Tensor, Tensor | None], output: Tensor) -> None:
-        x, weight, _ = inputs
-        ctx.save_for_backward(x, weight)
-
-    @staticmethod
-    def backward(ctx: Any, grad: Tensor) -> tuple[Tensor | None, Tensor | None, Tensor | None]:
-        x, weight = ctx.saved_tensors
-        grad_x = grad_w = grad_b = None
-        if ctx.needs_input_grad[0]:
-            grad_x = grad @ weight
-        flat = grad.reshape(-1, grad.shape[-1])
-        if ctx.needs_input_grad[1]:
-            grad_w = (x.reshape(-1, x.shape[-1]).t() @ flat).t()
-        if ctx.needs_input_grad[2]:
-            grad_b = flat.sum(0)
-        return grad_x, grad_w, grad_b
-
-
-class NarrowInputLinear(nn.Linear):
-    """``nn.Linear`` (the same parameters and state dict) for a few inputs and many outputs,
-    whose backward computes the weight gradient in the orientation the BLAS is fast in
-    (:class:`_NarrowInputLinear`): the entity and action encoders (2 to 6 inputs, d outputs)."""
-
-    def forward(self, x: Tensor) -> Tensor:
-        return _NarrowInputLinear.apply(x, self.weight, self.bias)  # type: ignore[no-any-return]
-
-
 def linear(in_dim: int, out_dim: int, num_agents: int | None = None) -> nn.Module:
-    """One ``nn.Linear`` shared by all agents (``num_agents`` None; a :class:`NarrowInputLinear`
-    for at most a quarter as many inputs as outputs) or a :class:`PerAgentLinear`."""
+    """One ``nn.Linear`` shared by all agents (``num_agents`` None) or a :class:`PerAgentLinear`."""
     if num_agents is None:
-        return NarrowInputLinear(in_dim, out_dim) if 4 * in_dim <= out_dim else nn.Linear(in_dim, out_dim)
+        return nn.Linear(in_dim, out_dim)
     return PerAgentLinear(num_agents, in_dim, out_dim)
