@@ -28,8 +28,8 @@ observation graph's edge list). FLOPs of one update come from
 own time, forward and backward, mean of 3 updates) over the reference matmul: the floor of
 ``update / matmul`` for eager code that computes the same products with the same kernels.
 
-Before and after: with ``--baseline REV`` (default: the revision before the update was made
-cheaper) each measurement runs in two subprocesses, one importing the package's ``src`` of
+Before and after: with ``--baseline REV`` (default: the revision before the update's latest
+change) each measurement runs in two subprocesses, one importing the package's ``src`` of
 ``REV`` (extracted with ``git archive`` into a temporary directory) and one the ``src`` next to
 this script. Both fill their replays (one after the other), then their updates are timed in
 turns, the order alternating between repeats, each right after its own process's matmul
@@ -45,6 +45,7 @@ for both, to time the code alone).
 
     python benchmarks/train_throughput.py [--methods ehcama,sac] [--hidden 64,256]
         [--fills untrained,random,heuristic] [--baseline REV|none] [--threads 1] [--device cpu]
+        [--profile K]  (with --baseline none: the K operations of largest own time per row)
 """
 
 from __future__ import annotations
@@ -69,8 +70,9 @@ import ehcama  # (before torch, as in training: it puts large tensors on huge pa
 import torch
 
 ROOT = Path(__file__).resolve().parents[1]
-BASELINE = "8439a0d"
-"""The last revision before the update was made cheaper (issue 13)."""
+BASELINE = "da49e7b"
+"""The last revision before the update's latest change (``c27b0fa``: the critics' split step, the
+written-out attention, fused Adam; issue 13)."""
 PAPER_RATIO = 0.04
 FILLS = ("untrained", "random", "heuristic")
 MATMUL_OPS = frozenset({"aten::mm", "aten::addmm", "aten::bmm", "aten::baddbmm", "aten::addbmm"})
@@ -131,6 +133,32 @@ def matmul_floor(update: Any, device: torch.device, repeats: int = 3) -> float:
     attr = "self_device_time_total" if device.type == "cuda" else "self_cpu_time_total"
     micros = sum(getattr(event, attr) for event in prof.key_averages() if event.key in MATMUL_OPS)
     return micros * 1e-6 / repeats
+
+
+def top_ops(update: Any, device: torch.device, count: int, repeats: int = 3) -> list[str]:
+    """The ``count`` operations of largest own time in ``repeats`` profiled updates, as lines:
+    milliseconds per update, share of the profiled total, name, and the input shapes of the
+    operation's costliest call signature."""
+    from torch.profiler import ProfilerActivity, profile
+
+    activities = [ProfilerActivity.CPU] + ([ProfilerActivity.CUDA] if device.type == "cuda" else [])
+    with profile(activities=activities, record_shapes=True) as prof:
+        for _ in range(repeats):
+            update()
+        _sync(device)
+    attr = "self_device_time_total" if device.type == "cuda" else "self_cpu_time_total"
+    costliest: dict[str, Any] = {}
+    for e in prof.key_averages(group_by_input_shape=True):
+        if e.key not in costliest or getattr(e, attr) > getattr(costliest[e.key], attr):
+            costliest[e.key] = e
+    events = sorted(prof.key_averages(), key=lambda e: getattr(e, attr), reverse=True)
+    total = sum(getattr(e, attr) for e in events)
+    lines = [f"  own time per update: {total * 1e-3 / repeats:.1f} ms in all"]
+    for e in events[:count]:
+        own = getattr(e, attr)
+        shapes = str(costliest[e.key].input_shapes)[:80] if e.key in costliest else ""
+        lines.append(f"  {own * 1e-3 / repeats:8.2f} ms {100 * own / total:5.1f}%  {e.key:<32} costliest: {shapes}")
+    return lines
 
 
 class Bench:
@@ -221,11 +249,13 @@ class Bench:
 
 
 def measure(method: str, hidden: int, fill: str, device: torch.device, repeats: int, flops: bool,
-            uavs: int = 20) -> dict[str, Any]:  # fmt: skip
-    """Fill a fresh trainer's replay (or rollout) with whole episodes of ``fill`` and time its update."""
+            uavs: int = 20, profile: int = 0) -> dict[str, Any]:  # fmt: skip
+    """Fill a fresh trainer's replay (or rollout) with whole episodes of ``fill`` and time its
+    update; with ``profile`` the row carries the lines of :func:`top_ops` (``profile``)."""
     bench = Bench(method, hidden, fill, device, uavs)
     timings = [bench.time_once() for _ in range(repeats)]
-    return bench.finish([u for u, _ in timings], [m for _, m in timings], flops)
+    ops = top_ops(bench.update, device, profile) if profile else []
+    return {**bench.finish([u for u, _ in timings], [m for _, m in timings], flops), "profile": ops}
 
 
 class Worker:
@@ -313,8 +343,12 @@ def main() -> None:
     parser.add_argument("--threads", type=int, default=0, help="torch threads (0: torch's default)")
     parser.add_argument("--uavs", type=int, default=20, help="team size N (20: the paper's training size)")
     parser.add_argument("--no-flops", action="store_true", help="skip the FLOP count")
+    parser.add_argument("--profile", type=int, default=0, metavar="K",
+                        help="with --baseline none: after each row, the K operations of largest own time")  # fmt: skip
     parser.add_argument("--worker", action="store_true", help=argparse.SUPPRESS)
     args = parser.parse_args()
+    if args.profile and args.baseline != "none":
+        parser.error(f"--profile needs --baseline none (it profiles the current code), got --baseline {args.baseline}")
     if args.threads:
         torch.set_num_threads(args.threads)
     from ehcama.algos import METHODS
@@ -337,7 +371,8 @@ def main() -> None:
             for hidden in widths:
                 for fill in fills:
                     if baseline is None:
-                        rows = [("current", measure(method, hidden, fill, device, args.repeats, not args.no_flops, args.uavs), "")]
+                        row = measure(method, hidden, fill, device, args.repeats, not args.no_flops, args.uavs, args.profile)
+                        rows = [("current", row, "")]
                     else:
                         workers = []
                         try:
@@ -354,6 +389,8 @@ def main() -> None:
                               f"{r['update_ms']:>10.1f} {r['matmul_ms']:>10.1f} {r['update_over_matmul']:>10.2f} "
                               f"{r['floor_over_matmul']:>9.2f} "
                               f"{r['slots_per_s']:>8.0f} {r['gflop_per_update']:>10.2f} {versus:>10}", flush=True)  # fmt: skip
+                        for line in r.get("profile", []):
+                            print(line, flush=True)
                     if baseline is not None:
                         same = "the same as" if before["params"] == after["params"] else "DIFFERENT from"
                         print(f"  parameters after {after['updates']} updates from one seed: {same} {args.baseline}'s", flush=True)

@@ -40,3 +40,13 @@ def test_compiled_losses_benchmark_compiles_and_compares_with_eager():
     lines = proc.stdout.splitlines()
     assert "graphs" in lines[0] and lines[1].startswith("eager") and lines[2].startswith("compiled")
     assert float(lines[3].rsplit(" ", 1)[1]) > 0
+
+
+def test_update_parts_benchmark_compares_each_part_with_the_form_it_replaced():
+    proc = _run("update_parts.py", "--hidden", "8", "--uavs", "4", "--batch", "4", "--density", "0.5", "--repeats", "2")
+    assert proc.returncode == 0, proc.stderr[-2000:]
+    lines = proc.stdout.splitlines()
+    forms = [line.split("ms")[0].rsplit(None, 1)[0].strip() for line in lines if line.startswith("  ")]
+    assert forms == ["written out", "SDPA, boolean mask"] * 2 + ["fused", "foreach", "per tensor"], proc.stdout
+    diffs = [float(line.rsplit(" ", 1)[1]) for line in lines if line.startswith("  ") and "diff" in line]
+    assert max(diffs) < 1e-4, proc.stdout  # the same attention and the same Adam, up to rounding

@@ -182,8 +182,9 @@ class Trainer:
         self.learner: Learner = build_learner(cfg).to(self.device)
         self.groups = self.learner.param_groups()
         self.clip_units = self.learner.clip_units()
-        # fused: one kernel per step for all of a group's tensors (0.4 ms a step here against 2.8 for
-        # torch's per-tensor default on the CPU); the same Adam, equal up to rounding
+        # fused: one kernel per step for all of a group's tensors (EHCAMA at d = 64: 2.4-2.6x faster
+        # than foreach and 3.6-3.8x than torch's per-tensor default on the CPU,
+        # benchmarks/update_parts.py); the same Adam, equal up to rounding
         fused = self.device.type in ("cpu", "cuda")
         self.optimizers = {name: torch.optim.Adam(params, lr=cfg.lr, fused=fused) for name, params in self.groups.items()}
         self.buffer: GraphReplayBuffer | None = None

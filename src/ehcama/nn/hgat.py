@@ -190,10 +190,10 @@ class HGATLayer(nn.Module):
         ``group (B, M, d)``, ``mask`` prepared from ``(B, N, M)``. Returns ``(B, N, hidden)``.
 
         Written out (a batched product with the mask's additive bias, softmax, a batched
-        product) rather than ``scaled_dot_product_attention``, whose CPU kernel took 1.3-2.8x
-        as long as these three forward and 1.3-2.2x forward and backward at the communication
-        layer's sizes (128 x 20 queries of 4 heads over 20 UAVs, one thread, three runs).
-        Equal to it up to rounding.
+        product) rather than ``scaled_dot_product_attention``, whose CPU kernel took 1.4-1.5x
+        as long as these three forward and backward at the communication layer's sizes (128 x 20
+        queries of 4 heads over 20 UAVs, one thread; forward alone 1.0-1.2x):
+        ``benchmarks/update_parts.py``. Equal to it up to rounding.
         """
         b, heads, n, hd = q.shape
         m = group.shape[1]
