@@ -375,6 +375,9 @@ def test_trained_only_evaluates_the_trained_trials_at_new_n_and_trains_nothing(t
 # ---------------------------------------------------------------- the real Ray path, the CLI and the figures
 @pytest.mark.slow
 @pytest.mark.xdist_group("ray")  # one Ray cluster at a time: see tests/test_faults.py
+# 100-300 s on 2 cores; a shared host under heavy load once took over the suite's 900 s, so this
+# test alone gets 1,800 s before it counts as hung
+@pytest.mark.timeout(1800)
 def test_smoke_experiments_through_ray_share_runs_and_redraw_from_files(tmp_path, capsys, monkeypatch):
     pytest.importorskip("ray")
     import ehcama.experiments as experiments

@@ -261,7 +261,9 @@ def test_a_grid_on_a_two_node_cluster_survives_a_lost_node_and_a_killed_worker(t
                                   stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)  # fmt: skip
         try:
             paused = {k: control / f"paused-{k}" for k in keys()}
-            deadline = time.monotonic() + 180
+            # a hang guard, not a speed target: the whole test takes about 100 s alone, but the two
+            # trials took over 180 s to pause beside other work on a heavily loaded host
+            deadline = time.monotonic() + 600
             while not all(p.is_file() and p.read_text() for p in paused.values()):
                 assert driver.poll() is None and time.monotonic() < deadline, driver.communicate()[1][-1500:]
                 time.sleep(0.1)
