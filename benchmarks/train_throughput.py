@@ -123,30 +123,29 @@ def matmul_floor(update: Any, device: torch.device, repeats: int = 3) -> float:
     However the rest of an update is fused or removed, an eager update costs at least this much
     without fewer FLOPs or faster kernels, so ``floor / matmul`` bounds ``update / matmul`` from below.
     """
+    prof, attr = _profiled(update, device, repeats)
+    micros = sum(getattr(event, attr) for event in prof.key_averages() if event.key in MATMUL_OPS)
+    return micros * 1e-6 / repeats
+
+
+def _profiled(update: Any, device: torch.device, repeats: int, record_shapes: bool = False) -> tuple[Any, str]:
+    """``torch.profiler`` over ``repeats`` updates, and the name of the events' own-time
+    attribute on ``device``."""
     from torch.profiler import ProfilerActivity, profile
 
     activities = [ProfilerActivity.CPU] + ([ProfilerActivity.CUDA] if device.type == "cuda" else [])
-    with profile(activities=activities) as prof:
+    with profile(activities=activities, record_shapes=record_shapes) as prof:
         for _ in range(repeats):
             update()
         _sync(device)
-    attr = "self_device_time_total" if device.type == "cuda" else "self_cpu_time_total"
-    micros = sum(getattr(event, attr) for event in prof.key_averages() if event.key in MATMUL_OPS)
-    return micros * 1e-6 / repeats
+    return prof, "self_device_time_total" if device.type == "cuda" else "self_cpu_time_total"
 
 
 def top_ops(update: Any, device: torch.device, count: int, repeats: int = 3) -> list[str]:
     """The ``count`` operations of largest own time in ``repeats`` profiled updates, as lines:
     milliseconds per update, share of the profiled total, name, and the input shapes of the
     operation's costliest call signature."""
-    from torch.profiler import ProfilerActivity, profile
-
-    activities = [ProfilerActivity.CPU] + ([ProfilerActivity.CUDA] if device.type == "cuda" else [])
-    with profile(activities=activities, record_shapes=True) as prof:
-        for _ in range(repeats):
-            update()
-        _sync(device)
-    attr = "self_device_time_total" if device.type == "cuda" else "self_cpu_time_total"
+    prof, attr = _profiled(update, device, repeats, record_shapes=True)
     costliest: dict[str, Any] = {}
     for e in prof.key_averages(group_by_input_shape=True):
         if e.key not in costliest or getattr(e, attr) > getattr(costliest[e.key], attr):

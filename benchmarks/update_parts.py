@@ -1,6 +1,7 @@
 """Two parts of an update on their own, each against the form it replaced (issue 13): the masked
-attention of the communication layer, written out (``HGATLayer._aggregate``: a batched product
-with the mask's additive bias, softmax, a batched product) against
+attention of the communication layer, written out (``ehcama.nn.hgat.masked_attention``, what
+``HGATLayer._aggregate`` runs: a batched product with the mask's additive bias, softmax, a
+batched product) against
 ``torch.nn.functional.scaled_dot_product_attention`` with the boolean mask; and one Adam step
 over a learner's parameter groups, ``fused=True`` (what the trainer uses on the CPU and CUDA)
 against ``foreach=True`` and the per-tensor loop (``foreach=False``).
@@ -21,25 +22,17 @@ from __future__ import annotations
 
 import argparse
 import statistics
-import time
+import sys
 from dataclasses import replace
+from pathlib import Path
 from typing import Any
 
-import ehcama  # noqa: F401  (before torch, as in training: huge pages for large tensors)
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+from train_throughput import _timed  # noqa: E402  (imports ehcama before torch, as training does)
 
 # isort: split
-import torch
-import torch.nn.functional as F
-
-
-def _timed(fn: Any, device: torch.device) -> float:
-    if device.type == "cuda":
-        torch.cuda.synchronize()
-    t0 = time.perf_counter()
-    fn()
-    if device.type == "cuda":
-        torch.cuda.synchronize()
-    return time.perf_counter() - t0
+import torch  # noqa: E402
+import torch.nn.functional as F  # noqa: E402
 
 
 def in_turns(forms: dict[str, Any], repeats: int, device: torch.device) -> dict[str, list[float]]:
@@ -65,7 +58,7 @@ def report(title: str, times: dict[str, list[float]], diffs: dict[str, float]) -
 
 def attention(batch: int, uavs: int, hidden: int, heads: int, density: float, repeats: int, device: torch.device,
               generator: torch.Generator) -> None:  # fmt: skip
-    from ehcama.nn.hgat import attention_mask
+    from ehcama.nn.hgat import attention_mask, masked_attention
 
     hd = hidden // heads
     b, n = batch, uavs
@@ -75,8 +68,8 @@ def attention(batch: int, uavs: int, hidden: int, heads: int, density: float, re
     q0, k0, v0 = (torch.randn(b, heads, n, hd, generator=generator).to(device) for _ in range(3))
 
     def written_out(q: torch.Tensor, k: torch.Tensor, v: torch.Tensor) -> torch.Tensor:
-        scores = torch.baddbmm(prepared.bias, q.reshape(b * heads, n, hd), k.reshape(b * heads, n, hd).transpose(1, 2), alpha=hd**-0.5)
-        return torch.bmm(scores.softmax(dim=-1), v.reshape(b * heads, n, hd)).view(b, heads, n, hd)
+        flat = (t.reshape(b * heads, -1, hd) for t in (q, k, v))
+        return masked_attention(*flat, prepared).view(b, heads, n, hd)
 
     def sdpa(q: torch.Tensor, k: torch.Tensor, v: torch.Tensor) -> torch.Tensor:
         return F.scaled_dot_product_attention(q, k, v, attn_mask=mask.unsqueeze(1))

@@ -100,6 +100,21 @@ class AttentionMask:
     has_neighbour: Tensor
 
 
+def masked_attention(q: Tensor, k: Tensor, v: Tensor, mask: AttentionMask) -> Tensor:
+    """Scaled dot-product attention of ``q (B * heads, N, hd)`` over ``k, v (B * heads, M, hd)``
+    with ``mask``'s additive bias: ``(B * heads, N, hd)`` (rows without a neighbour are left for
+    the caller to zero with ``mask.has_neighbour``).
+
+    Written out (a batched product with the bias, softmax, a batched product) rather than
+    ``scaled_dot_product_attention``, whose CPU kernel took 1.4-1.5x as long as these three
+    forward and backward at the communication layer's sizes (128 x 20 queries of 4 heads over
+    20 UAVs, one thread; forward alone 1.0-1.2x): ``benchmarks/update_parts.py``. Equal to it
+    up to rounding.
+    """
+    scores = torch.baddbmm(mask.bias, q, k.transpose(1, 2), alpha=q.shape[-1] ** -0.5)
+    return torch.bmm(scores.softmax(dim=-1), v)
+
+
 def attention_mask(mask: Tensor, heads: int, dtype: torch.dtype = torch.float32) -> AttentionMask:
     """:class:`AttentionMask` of ``mask (B, N, M)`` for ``heads`` attention heads."""
     b, n, m = mask.shape
@@ -187,13 +202,8 @@ class HGATLayer(nn.Module):
 
     def _aggregate(self, q: Tensor, group: Tensor, mask: AttentionMask, index: int) -> Tensor:
         """Masked attention of the queries over one group shared by all queries:
-        ``group (B, M, d)``, ``mask`` prepared from ``(B, N, M)``. Returns ``(B, N, hidden)``.
-
-        Written out (a batched product with the mask's additive bias, softmax, a batched
-        product) rather than ``scaled_dot_product_attention``, whose CPU kernel took 1.4-1.5x
-        as long as these three forward and backward at the communication layer's sizes (128 x 20
-        queries of 4 heads over 20 UAVs, one thread; forward alone 1.0-1.2x):
-        ``benchmarks/update_parts.py``. Equal to it up to rounding.
+        ``group (B, M, d)``, ``mask`` prepared from ``(B, N, M)``. Returns ``(B, N, hidden)``
+        (:func:`masked_attention` per head).
         """
         b, heads, n, hd = q.shape
         m = group.shape[1]
@@ -201,8 +211,7 @@ class HGATLayer(nn.Module):
             return q.new_zeros(b, n, self.hidden)
         k = self.keys[index](group).view(b, m, heads, hd).transpose(1, 2).reshape(b * heads, m, hd)
         v = self.values[index](group).view(b, m, heads, hd).transpose(1, 2).reshape(b * heads, m, hd)
-        scores = torch.baddbmm(mask.bias, q.reshape(b * heads, n, hd), k.transpose(1, 2), alpha=hd**-0.5)
-        attended = torch.bmm(scores.softmax(dim=-1), v).view(b, heads, n, hd).transpose(1, 2).reshape(b, n, self.hidden)
+        attended = masked_attention(q.reshape(b * heads, n, hd), k, v, mask).view(b, heads, n, hd).transpose(1, 2).reshape(b, n, self.hidden)
         return torch.where(mask.has_neighbour, attended, torch.zeros_like(attended))
 
     def _aggregate_edges(self, q: Tensor, edges: EdgeGroup, index: int) -> Tensor:
