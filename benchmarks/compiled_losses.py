@@ -13,10 +13,12 @@ traces (fewer graphs; a run would then no longer be reproducible from its seed a
 cache and the empty-edge-list shortcut (the same results), so that besides the draws only the
 critics' freezing in the actor loss breaks the graph; the script prints how many graphs it
 made. On CUDA (``--device cuda``), where an update is many small kernel launches, fusion may
-matter more than on the CPU.
+matter more than on the CPU. ``--cpp-wrapper`` calls the kernels from inductor's C++ wrapper
+instead of its Python one (fewer costs per call); ``--max-autotune`` lets inductor time its own
+C++ matrix products against ATen's (a much longer compile).
 
     python benchmarks/compiled_losses.py [--method ehcama] [--hidden 64] [--fill heuristic]
-        [--repeats 11] [--threads 1] [--device cpu] [--global-rng]
+        [--repeats 11] [--threads 1] [--device cpu] [--global-rng] [--cpp-wrapper] [--max-autotune]
 """
 
 from __future__ import annotations
@@ -50,6 +52,8 @@ def main() -> None:
     parser.add_argument("--threads", type=int, default=1)
     parser.add_argument("--device", default="cpu", help="cpu, cuda or auto")
     parser.add_argument("--global-rng", action="store_true", help="draw the policy noise from the global RNG")
+    parser.add_argument("--cpp-wrapper", action="store_true", help="inductor's C++ wrapper around the kernels (CPU)")
+    parser.add_argument("--max-autotune", action="store_true", help="inductor's max_autotune (its own C++ GEMMs on the CPU)")
     args = parser.parse_args()
     torch.set_num_threads(args.threads)
     import ehcama.nn.heads as heads
@@ -63,7 +67,8 @@ def main() -> None:
     bench = Bench(args.method, args.hidden, args.fill, device)
     trainer = bench.trainer
     eager = trainer.learner.losses
-    compiled = torch.compile(eager, dynamic=True)
+    options = {**({"cpp_wrapper": True} if args.cpp_wrapper else {}), **({"max_autotune": True} if args.max_autotune else {})}
+    compiled = torch.compile(eager, dynamic=True, options=options or None)
     t0 = time.perf_counter()
     trainer.learner.losses = compiled
     for _ in range(3):  # compile (and recompile for the first new sizes)
