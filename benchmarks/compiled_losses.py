@@ -67,7 +67,7 @@ def main() -> None:
     bench = Bench(args.method, args.hidden, args.fill, device)
     trainer = bench.trainer
     eager = trainer.learner.losses
-    options = {**({"cpp_wrapper": True} if args.cpp_wrapper else {}), **({"max_autotune": True} if args.max_autotune else {})}
+    options = {name: True for name, on in (("cpp_wrapper", args.cpp_wrapper), ("max_autotune", args.max_autotune)) if on}
     compiled = torch.compile(eager, dynamic=True, options=options or None)
     t0 = time.perf_counter()
     trainer.learner.losses = compiled
