@@ -232,7 +232,9 @@ class Trainer:
             batch = self.buffer.sample(self.cfg.batch_size, generator=self.sample_gen)
         losses, stats = self.learner.losses(batch, generator=self.act_gen)
         values = torch.stack(list(losses.values()))
-        if not bool(torch.isfinite(values).all()):  # the update's one device-to-host read
+        # the update's one read of a value (on CUDA, the relative encoders' nonzero, which sizes
+        # their edge lists, also waits for the device)
+        if not bool(torch.isfinite(values).all()):
             name, loss = next((k, v) for k, v in losses.items() if not torch.isfinite(v))
             raise NonFiniteError(f"loss {name!r} became {loss.item()} at update {self.updates}")
         for opt in self.optimizers.values():
