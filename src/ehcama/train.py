@@ -232,8 +232,9 @@ class Trainer:
             batch = self.buffer.sample(self.cfg.batch_size, generator=self.sample_gen)
         losses, stats = self.learner.losses(batch, generator=self.act_gen)
         values = torch.stack(list(losses.values()))
-        # the update's one read of a value (on CUDA, the relative encoders' nonzero, which sizes
-        # their edge lists, also waits for the device)
+        # one read for all the losses, not one per loss (on CUDA the device is also waited for by
+        # the sample's read of the replay's size and the relative encoders' nonzero, which
+        # sizes their edge lists)
         if not bool(torch.isfinite(values).all()):
             name, loss = next((k, v) for k, v in losses.items() if not torch.isfinite(v))
             raise NonFiniteError(f"loss {name!r} became {loss.item()} at update {self.updates}")
