@@ -1,6 +1,6 @@
 """Two groups of finished trials on the same evaluation episodes: seed means, the rliable IQM
-over seeds and episodes [stratified-bootstrap 95% interval] and P(group A > group B), on CFE and
-return. For comparisons that no experiment table holds, such as one method under two configs
+over training runs [stratified-bootstrap 95% interval over runs] and P(group A > group B) over
+runs (paired by seed: the same seed's runs saw the same episodes), on CFE and return. For comparisons that no experiment table holds, such as one method under two configs
 (its trials then live in two experiment directories, e.g. ``converged`` and
 ``converged-absolute``). Each trial's ``result.json`` carries its per-episode values; the trials
 of a group are its seeds (one row each at ``--uavs``), paired with B's by seed.
@@ -16,7 +16,7 @@ from pathlib import Path
 
 import numpy as np
 
-from ehcama.experiments.rlstats import improvement_probabilities, iqm_intervals
+from ehcama.experiments.rlstats import improvement_interval, run_intervals
 from ehcama.experiments.trial import read_result
 
 METRICS = ("cfe", "return")
@@ -53,10 +53,11 @@ def main() -> None:
         sys.exit(f"compare_trials: no seed in both groups (A: {sorted(a)}, B: {sorted(b)})")
     print(f"N = {args.uavs}, seeds {seeds}: A = {name_a} ({a_dirs[0].parent.parent.name}), B = {name_b} ({b_dirs[0].parent.parent.name})")
     for metric in METRICS:
-        ma = np.array([a[s][metric] for s in seeds])
+        ma = np.array([a[s][metric] for s in seeds])  # (runs, episodes)
         mb = np.array([b[s][metric] for s in seeds])
-        iqm = iqm_intervals({"A": ma, "B": mb})
-        p = improvement_probabilities(ma, {"B": mb})["B"]
+        ra, rb = ma.mean(axis=1, keepdims=True), mb.mean(axis=1, keepdims=True)  # a run's score: its episode mean
+        iqm = run_intervals({"A": ra, "B": rb}, "iqm")
+        p = improvement_interval(ra, rb, paired=True)
         f = ".3f" if metric == "cfe" else ".1f"
         means = {k: ", ".join(format(v, f) for v in m.mean(1)) for k, m in (("A", ma), ("B", mb))}
         cells = {k: f"{format(iqm[k][0], f)} [{format(iqm[k][1], f)}, {format(iqm[k][2], f)}]" for k in ("A", "B")}

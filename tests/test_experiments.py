@@ -251,17 +251,19 @@ def test_result_files_hold_the_few_seed_statistics_of_every_episode(tmp_path):
     plan = make_plan("scalability", "smoke", methods=("ehcama", "sac"), uavs=(4,), seeds=(0, 1))
     run_experiment(plan, tmp_path, backend="local", echo=lambda *_: None)
     md = (tmp_path / "scalability.md").read_text()
-    assert "Few-seed statistics (rliable" in md
+    assert "Few-seed statistics over training runs (rliable" in md
     per_episode = [json.loads(p.read_text())["per_episode"]["cfe"] for p in sorted(tmp_path.glob("trials/sac-*/evals/n4.json"))]
     assert len(per_episode) == 2 and len(per_episode[0]) == plan.trials[0].eval_episodes[0]
-    sac = next(line for line in md.splitlines() if line.startswith("| sac | 4 | 4 | 2 x "))
+    few, noise = md.split("Few-seed statistics over training runs")[1].split("evaluation noise only")
+    sac = next(line for line in few.splitlines() if line.startswith("| sac | 4 | 4 | 2 |"))
     cells = [c.strip() for c in sac.strip("|").split("|")]
-    iqm = float(cells[4].split(" ")[0])
-    assert iqm == pytest.approx(stats.trim_mean(np.ravel(per_episode), 0.25), abs=5e-4)
-    p_cfe = float(cells[6].split(" ")[0])
-    assert 0.0 <= p_cfe <= 1.0
-    ehcama = next(line for line in md.splitlines() if line.startswith("| ehcama | 4 | 4 | 2 x "))
+    runs = [np.mean(v) for v in per_episode]  # a run's score: its mean over its episodes
+    assert float(cells[5].split(" ")[0]) == pytest.approx(stats.trim_mean(runs, 0.25), abs=5e-4)  # IQM over runs
+    assert 0.0 <= float(cells[7].split(" ")[0]) <= 1.0 and cells[7].endswith("paired")  # same seeds, same episodes
+    ehcama = next(line for line in few.splitlines() if line.startswith("| ehcama | 4 | 4 | 2 |"))
     assert ehcama.rstrip().endswith("|  |  |")  # no probability of EHCAMA against itself
+    sac_noise = next(line for line in noise.splitlines() if line.startswith(f"| sac | 4 | 4 | 2 x {len(per_episode[0])} |"))
+    assert float(sac_noise.split("|")[5].split()[0]) == pytest.approx(np.mean(runs), abs=5e-4)
     marl = json.loads((tmp_path / "marl_eval.json").read_text())
     assert marl["ehcama"]["recon_n4"]["sac"]["seed_0"]["absolute_metrics"]["cfe"] in per_episode
     # the reference policies on the trials' own episodes, beside the methods and against EHCAMA
@@ -274,8 +276,8 @@ def test_result_files_hold_the_few_seed_statistics_of_every_episode(tmp_path):
                           seed=spec.seed + EVAL_SEED_OFFSET)  # fmt: skip
     kept = json.loads(next(tmp_path.glob(f"references/heuristic-n4-s{spec.seed}-e*.json")).read_text())
     assert kept["per_episode"]["cfe"] == pytest.approx(direct["cfe"].tolist())
-    heuristic = next(line for line in md.splitlines() if line.startswith("| heuristic (reference) | 4 | 4 | 2 x "))
-    assert 0.0 <= float(heuristic.strip("|").split("|")[6].split()[0]) <= 1.0  # P(EHCAMA > heuristic)
+    heuristic = next(line for line in few.splitlines() if line.startswith("| heuristic (reference) | 4 | 4 | 2 |"))
+    assert 0.0 <= float(heuristic.strip("|").split("|")[7].split()[0]) <= 1.0  # P(EHCAMA > heuristic)
     assert "| random (reference) | 4 | 4 | 2 |" in md
     assert "reference" not in (tmp_path / "scalability.csv").read_text()  # the CSV holds trained methods only
 
@@ -308,11 +310,14 @@ def test_a_cell_over_one_seed_says_it_has_no_interval():
     ehcama = next(line for line in by_n.splitlines() if line.startswith("| ehcama |"))
     assert ehcama.count("[") == 1 and ehcama.endswith("(1 seed: no interval) |")
     stats = rliable_tables(plan, per_episode_values(rows))
-    sac6 = next(line for line in stats.splitlines() if line.startswith("| sac | 6 | 6 | 2 x 8 |"))
-    assert "[" in sac6.split("|")[5] and sac6.split("|")[7].strip().endswith("(1 seed: no interval)")  # IQM has 2 seeds, P pairs with 1
-    ehcama6 = next(line for line in stats.splitlines() if line.startswith("| ehcama | 6 | 6 | 1 x 8 |"))
-    assert ehcama6.split("|")[5].strip().endswith("(1 seed: no interval)")
-    assert "[" in next(line for line in stats.splitlines() if line.startswith("| sac | 4 | 4 | 2 x 8 |")).split("|")[7]
+    cells = {tuple(c.strip() for c in line.strip("|").split("|")[:4]): [c.strip() for c in line.strip("|").split("|")]
+             for line in stats.split("evaluation noise only")[0].splitlines() if line.startswith("| ")}  # fmt: skip
+    sac6, ehcama6 = cells[("sac", "6", "6", "2")], cells[("ehcama", "6", "6", "1")]
+    assert "[" in sac6[5] and sac6[7].endswith("(1 run: no interval)")  # IQM over 2 runs; P against EHCAMA's 1 run
+    assert ehcama6[5].endswith("(1 run: no interval)")
+    assert "[" in cells[("sac", "4", "4", "2")][7] and cells[("sac", "4", "4", "2")][7].endswith("paired")  # same seeds
+    noise = stats.split("evaluation noise only")[1]
+    assert "| ehcama | 6 | 6 | 1 x 8 | " in noise and "[" in noise.split("| ehcama | 6 | 6 | 1 x 8 | ")[1].split("\n")[0]
 
 
 def test_transfer_puts_the_reference_policies_beside_the_transferred_policy_at_every_n(tmp_path):
@@ -326,8 +331,9 @@ def test_transfer_puts_the_reference_policies_beside_the_transferred_policy_at_e
     # at the trained N as before, and at N = 6 with the transferred policy's trained N and episodes
     for policy in ("random", "heuristic"):
         assert f"| {policy} (reference) | 4 | 4 | 1 |" in md and f"| {policy} (reference) | 4 | 6 | 1 |" in md
-    heuristic = next(line for line in md.splitlines() if line.startswith("| heuristic (reference) | 4 | 6 | 1 x 2 |"))
-    assert 0.0 <= float(heuristic.strip("|").split("|")[6].split()[0]) <= 1.0  # P(EHCAMA from 4 > heuristic) at 6
+    few = md.split("Few-seed statistics over training runs")[1].split("evaluation noise only")[0]
+    heuristic = next(line for line in few.splitlines() if line.startswith("| heuristic (reference) | 4 | 6 | 1 |"))
+    assert 0.0 <= float(heuristic.strip("|").split("|")[7].split()[0]) <= 1.0  # P(EHCAMA from 4 > heuristic) at 6
     transferred = md.split("CFE of the policies trained at N = 4, evaluated at N")[1].split("CFE of the policies trained and")[0]
     assert "| heuristic (reference) |" in transferred
     spec = plan.trials[0]

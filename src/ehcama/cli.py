@@ -395,6 +395,30 @@ def plot(directory: Path) -> None:
 
 
 @app.command()
+@click.argument("directory", type=click.Path(path_type=Path))
+@click.option("--readme", default=None, type=click.Path(path_type=Path),
+              help="Also rewrite this file's generated block (between the report's two marker lines).")
+@click.option("--check", is_flag=True, help="Write nothing; exit 1 when a page (or the README block) differs from what the result files give.")
+def report(directory: Path, readme: Path | None, check: bool) -> int:
+    """Write the results page (report.md) of an experiment directory from its result files:
+    statistics over training runs and the verdict on each of the paper's claims."""
+    from ehcama.experiments.report import PAGE, render, write_report
+
+    if not directory.is_dir():
+        _fail(f"{directory} is not a directory")
+    if check:
+        stale = [path for path, text in render(directory, readme).items() if not path.is_file() or path.read_text() != text]
+        for path in stale:
+            click.echo(f"out of date: {path} (`ehcama report {directory}` rewrites it)")
+        if not stale:
+            click.echo(f"up to date: {directory / PAGE}" + (f" and {readme}" if readme else ""))
+        return 1 if stale else 0
+    for path in write_report(directory, readme):
+        click.echo(f"wrote {path}")
+    return 0
+
+
+@app.command()
 @click.argument("paths", nargs=-1, required=True, type=click.Path(path_type=Path))
 def checkpoint(paths: tuple[Path, ...]) -> None:
     """Write portable.pt of unfinished runs: the last checkpoint without its replay.

@@ -30,6 +30,7 @@ from ehcama.evaluation import METRICS
 from ehcama.experiments.peers import is_peer
 from ehcama.experiments.plan import ExperimentPlan
 from ehcama.experiments.references import REFERENCE_POLICIES, reference_label, reference_rows
+from ehcama.experiments.rlstats import LEARNED_RULE_SHORT
 from ehcama.experiments.runner import trial_dir
 from ehcama.experiments.trial import CURVE_FIELDS, ROW_FIELDS, is_finished, read_result
 from ehcama.io import atomic_write_text
@@ -207,49 +208,102 @@ def per_episode_values(rows: list[dict[str, Any]]) -> dict[tuple[str, int, int, 
     return values
 
 
+RunKey = tuple[str, int, int]
+"""(method, trained N, evaluated N): the runs of one method at one cell of a table."""
+
+
+def run_groups(values: dict[tuple[str, int, int, int], dict[str, list[float]]]) -> dict[RunKey, dict[int, dict[str, np.ndarray]]]:
+    """``{(method, trained N, evaluated N): {seed: {metric: per-episode values}}}``: the
+    training runs (seeds) of each cell, each with its evaluation episodes."""
+    groups: dict[RunKey, dict[int, dict[str, np.ndarray]]] = defaultdict(dict)
+    for (method, trained, n, seed), v in values.items():
+        groups[(method, trained, n)][seed] = {m: np.asarray(x, dtype=np.float64) for m, x in v.items()}
+    return groups
+
+
+def run_matrix(runs: dict[int, dict[str, np.ndarray]], metric: str, seeds: list[int] | None = None) -> np.ndarray:
+    """``(runs, 1)``: each run's score, its mean over its evaluation episodes, in seed order."""
+    return np.array([[float(np.mean(runs[s][metric]))] for s in (sorted(runs) if seeds is None else seeds)])
+
+
+def compare_runs(a: dict[int, dict[str, np.ndarray]], b: dict[int, dict[str, np.ndarray]], metric: str,
+                 same_episodes: bool = True) -> tuple[tuple[float, float, float], bool]:  # fmt: skip
+    """``(P(A > B) [95% interval] over runs, paired)`` on ``metric``: paired by seed when both
+    have the same seeds and ``same_episodes`` (the seeds' evaluation episodes are the same for
+    both: the same evaluated N), else the runs of each resampled independently."""
+    from ehcama.experiments.rlstats import improvement_interval
+
+    paired = same_episodes and sorted(a) == sorted(b)
+    return improvement_interval(run_matrix(a, metric), run_matrix(b, metric), paired=paired), paired
+
+
+def learned_count(key: RunKey, runs: dict[int, dict[str, np.ndarray]],
+                  groups: dict[RunKey, dict[int, dict[str, np.ndarray]]]) -> str:  # fmt: skip
+    """``"k/n"``: the runs of a cell that left the untrained level (:func:`ehcama.experiments.rlstats.learned`,
+    against the random policy on each run's own episodes); ``""`` without the random policy's."""
+    from ehcama.experiments.rlstats import learned
+
+    random = groups.get((reference_label("random"), key[1], key[2]), {})
+    if key[0] in map(reference_label, REFERENCE_POLICIES) or any(s not in random for s in runs):
+        return ""
+    k = sum(learned(float(np.mean(runs[s]["return"])), float(np.mean(random[s]["return"]))) for s in runs)
+    return f"{k}/{len(runs)}"
+
+
+def interval_cell(stat: tuple[float, float, float], runs: int, digits: int = 3) -> str:
+    """``value [low, high]``; over one run a bootstrap over runs has no spread, so the cell says
+    so instead of showing a zero-width interval."""
+    if runs < 2:
+        return f"{stat[0]:.{digits}f} (1 run: no interval)"
+    return f"{stat[0]:.{digits}f} [{stat[1]:.{digits}f}, {stat[2]:.{digits}f}]"
+
+
 def rliable_tables(plan: ExperimentPlan, values: dict[tuple[str, int, int, int], dict[str, list[float]]],
                    metrics: tuple[str, ...] = ("cfe", "return")) -> str:  # fmt: skip
-    """The few-seed statistics (:mod:`ehcama.experiments.rlstats`) as Markdown: per method and
-    (trained N, evaluated N) the IQM over seeds and evaluation episodes with stratified-bootstrap
-    95% intervals, and the probability that EHCAMA beats each other method there."""
-    from ehcama.experiments.rlstats import improvement_probabilities, iqm_intervals
+    """The few-seed statistics over training runs (:mod:`ehcama.experiments.rlstats`) as
+    Markdown: per method and (trained N, evaluated N) the runs that learned, the IQM over runs
+    with its stratified-bootstrap 95% interval, and the probability that EHCAMA beats each other
+    method there (over runs, paired by seed where both have the same seeds); then the seed mean's
+    interval from the evaluation episodes alone, labelled as such."""
+    from ehcama.experiments.rlstats import evaluation_noise_interval, run_intervals
 
-    groups: dict[tuple[str, int, int], dict[int, dict[str, list[float]]]] = defaultdict(dict)
-    for (method, trained, n, seed), v in values.items():
-        groups[(method, trained, n)][seed] = v
-    matrices: dict[str, dict[tuple[str, int, int], np.ndarray]] = {m: {} for m in metrics}
-    for key, by_seed in groups.items():
-        lengths = {len(v[metrics[0]]) for v in by_seed.values()}
-        if len(lengths) != 1:  # seeds evaluated on different numbers of episodes: no matrix
-            continue
-        for m in metrics:
-            matrices[m][key] = np.array([by_seed[s][m] for s in sorted(by_seed)])
+    groups = run_groups(values)
     order = {m: i for i, m in enumerate(plan.methods)}
-    keys = sorted(matrices[metrics[0]], key=lambda k: (k[1], k[2], order.get(k[0], len(order))))
+    keys = sorted(groups, key=lambda k: (k[1], k[2], order.get(k[0], len(order)), k[0]))
     if not keys:
         return ""
-    iqm = {m: iqm_intervals({f"{k}": matrices[m][k] for k in keys}) for m in metrics}
-    text = ("\nFew-seed statistics (rliable; Agarwal et al. 2021): interquartile mean over seeds and evaluation "
-            "episodes [stratified-bootstrap 95% interval], and P(EHCAMA > method) [95% interval] on the same episodes "
-            "(0.5: no difference).\n\n"
-            "| method | trained N | evaluated N | seeds x episodes | " + " | ".join(f"IQM {m}" for m in metrics)
+    text = ("\nFew-seed statistics over training runs (rliable; Agarwal et al. 2021): a run's score is its mean over its "
+            "evaluation episodes; IQM over runs [stratified-bootstrap 95% interval over runs]; P(EHCAMA > method) over "
+            "runs [95% interval] (paired: the same seeds on the same episodes, resampled together; 0.5: no difference); "
+            f"learned: {LEARNED_RULE_SHORT}.\n\n"
+            "| method | trained N | evaluated N | runs | learned | " + " | ".join(f"IQM {m}" for m in metrics)
             + " | " + " | ".join(f"P(ehcama > method) {m}" for m in metrics) + " |\n"
-            "|---|---:|---:|---:|" + "---|" * (2 * len(metrics)) + "\n")  # fmt: skip
+            "|---|---:|---:|---:|---:|" + "---|" * (2 * len(metrics)) + "\n")  # fmt: skip
+    noise = ("\nThe seed mean's interval from the evaluation episodes alone (evaluation noise only: each run's episodes "
+             "resampled, the runs held fixed; not an interval for a new training run).\n\n"
+             "| method | trained N | evaluated N | runs x episodes | " + " | ".join(f"mean {m}" for m in metrics) + " |\n"
+             "|---|---:|---:|---:|" + "---|" * len(metrics) + "\n")  # fmt: skip
     for k in keys:
         method, trained, n = k
-        ref = ("ehcama", trained, n)
+        runs = groups[k]
+        iqm = [interval_cell(run_intervals({"r": run_matrix(runs, m)}, "iqm")["r"], len(runs)) for m in metrics]
+        ref = groups.get(("ehcama", trained, n))
         probs = []
         for m in metrics:
-            other = matrices[m][k]
-            if method == "ehcama" or ref not in matrices[m] or matrices[m][ref].shape[1] != other.shape[1]:
+            if method == "ehcama" or ref is None:
                 probs.append("")
                 continue
-            p = improvement_probabilities(matrices[m][ref], {method: other})[method]
-            probs.append(_cell(p, min(len(matrices[m][ref]), len(other))))
-        shape = matrices[metrics[0]][k].shape
-        text += (f"| {label(method)} | {trained} | {n} | {shape[0]} x {shape[1]} | "
-                 + " | ".join(_cell(iqm[m][f"{k}"], shape[0]) for m in metrics) + " | " + " | ".join(probs) + " |\n")  # fmt: skip
-    return text
+            p, paired = compare_runs(ref, runs, m)
+            probs.append(interval_cell(p, min(len(ref), len(runs))) + (" paired" if paired else ""))
+        text += (f"| {label(method)} | {trained} | {n} | {len(runs)} | {learned_count(k, runs, groups)} | "
+                 + " | ".join(iqm) + " | " + " | ".join(probs) + " |\n")  # fmt: skip
+        lengths = {len(runs[s][metrics[0]]) for s in runs}
+        if len(lengths) == 1:  # the seeds' episode counts agree: a (runs, episodes) matrix
+            episodes = lengths.pop()
+            cells = [interval_cell(evaluation_noise_interval(np.array([runs[s][m] for s in sorted(runs)])), episodes)
+                     for m in metrics]  # fmt: skip
+            noise += f"| {label(method)} | {trained} | {n} | {len(runs)} x {episodes} | " + " | ".join(cells) + " |\n"
+    return text + noise
 
 
 def merge_marl_eval(path: Path, new: dict[str, Any]) -> dict[str, Any]:
