@@ -22,7 +22,7 @@ def run_episodes(
     num_envs: int | None = None,
     device: str | torch.device = "cpu",
 ) -> dict[str, np.ndarray]:
-    """Per-episode metrics of ``controller`` on episodes ``0 .. episodes - 1`` of ``seed``.
+    """Per-episode metrics of ``controller`` on episodes ``0`` to ``episodes - 1`` of ``seed``.
 
     Episode k of a seed is the same episode at any batch width (:class:`ReconEnv`), so the
     result does not depend on ``num_envs`` for a controller whose actions depend only on its

@@ -20,7 +20,7 @@ ACTION_CLAMP = 1e-6
 
 
 def tanh_log_det_jacobian(u: Tensor) -> Tensor:
-    """``log(1 - tanh(u)^2)`` written as ``2 (log 2 - u - softplus(-2u))``, stable for large |u|.
+    """``log(1 - tanh(u)^2)`` written as ``2 (log 2 - u - softplus(-2u))``, stable for large ``|u|``.
 
     This is the formula of ``torch.distributions.TanhTransform.log_abs_det_jacobian``.
     """
