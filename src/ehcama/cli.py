@@ -419,6 +419,37 @@ def report(directory: Path, readme: Path | None, check: bool) -> int:
 
 
 @app.command()
+@click.argument("directory", type=click.Path(path_type=Path))
+@click.option("--no-eval", is_flag=True, help="Validate the result files only; run no policy.")
+@click.option("--uavs", default=None, help="Comma-separated evaluated team sizes to run again (default: every one a trial has).")
+@click.option("--trials", default=None, help="Comma-separated trial-key prefixes to check (default: every trial).")
+@click.option("--tolerance", default=None, type=float, help="Largest shift of a metric's mean, in standard errors, counted as close (default 0.25).")
+def check(directory: Path, no_eval: bool, uavs: str | None, trials: str | None, tolerance: float | None) -> int:
+    """Check an experiment directory again: validate every result file, and run every trial's
+    policy.pt on its recorded episodes to compare with its files. Exit 1 when a file is invalid,
+    a number differs, or a trial has no policy to check."""
+    from ehcama.experiments.check import DEFAULT_TOLERANCE, check_directory
+
+    if not directory.is_dir():
+        _fail(f"{directory} is not a directory")
+    if tolerance is not None and not tolerance >= 0:
+        _fail(f"--tolerance must be a number >= 0, got {tolerance}")
+    sizes = _int_list("--uavs", uavs)
+    prefixes = [p for p in (trials or "").split(",") if p] or None
+    checks = check_directory(directory, evaluate=not no_eval, uavs=sizes,
+                             tolerance=DEFAULT_TOLERANCE if tolerance is None else tolerance, echo=click.echo,
+                             only=prefixes)  # fmt: skip
+    counts: dict[str, int] = {}
+    for c in checks:
+        counts[c.status] = counts.get(c.status, 0) + 1
+    click.echo(f"{len(checks)} checked: " + ", ".join(f"{v} {k}" for k, v in sorted(counts.items())))
+    bad = [c.key for c in checks if c.status in ("invalid", "differs", "no policy")]
+    if bad:
+        click.echo(f"not passed: {', '.join(bad)}")
+    return 1 if bad else 0
+
+
+@app.command()
 @click.argument("paths", nargs=-1, required=True, type=click.Path(path_type=Path))
 def checkpoint(paths: tuple[Path, ...]) -> None:
     """Write portable.pt of unfinished runs: the last checkpoint without its replay.

@@ -60,7 +60,10 @@ def run_experiment(plan: ExperimentPlan, out: Path, train: bool = True, trained_
     opts = {"backend": "ray", "cpus_per_trial": 1.0, "gpus_per_trial": 0.0, "address": None, "max_concurrent": 0,
             "verbose": 1, "echo": print, **options}  # fmt: skip
     check_options(**opts, import_ray=train)  # --no-train: still one line for a bad option
-    if not train and not any(read_result(trial_dir(Path(out), spec)) for spec in plan.trials):
+    # every result this plan reads, read once first: one that is not a result (a hand edit, a bad
+    # merge) refuses the directory as a whole, in one line, before anything is written
+    read = [read_result(trial_dir(Path(out), spec)) for spec in plan.trials]
+    if not train and not any(read):
         raise ValueError(f"--no-train: none of the {len(plan.trials)} trials of this {plan.experiment} has a result in {out}")
     if trained_only and not any(training_state(Path(out), spec) == "trained" or read_result(trial_dir(Path(out), spec))
                                 for spec in plan.trials):  # fmt: skip
@@ -84,6 +87,8 @@ def run_experiment(plan: ExperimentPlan, out: Path, train: bool = True, trained_
             tables = summary.pop("tables")
         else:
             tables, previous = results_plan(Path(out), plan)
+            for spec in tables.trials:  # the recorded trials too, before the record is written
+                read_result(trial_dir(Path(out), spec))
             summary = {"trials": len(plan.trials), "skipped": 0, "ran": 0, "errors": [], "wall_s": 0.0, "untrained": [],
                        "no_policy": []}  # fmt: skip
             write_record(Path(out), tables, previous, {"finished": time.strftime("%Y-%m-%dT%H:%M:%S"), "no_train": True,

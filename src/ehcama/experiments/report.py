@@ -477,8 +477,8 @@ def headline(results: Results, link: str | None = None) -> str:
     return text
 
 
-def page(results: Results) -> str:
-    """The whole results page."""
+def page(results: Results, draw: bool = True) -> str:
+    """The whole results page; ``draw`` also writes its profile figure beside it."""
     ns = results.native_ns()
     plans = results.plans
     preset = next(iter(plans.values())).preset
@@ -514,7 +514,8 @@ def page(results: Results) -> str:
                  "by the random (0) and heuristic (1) policies on its own episodes. A method's matrix holds the seeds that "
                  "every one of its tasks has.\n\n" + agg)  # fmt: skip
         if matrices:
-            profile_figure(matrices, results.out / PROFILE, "normalised CFE over runs and team sizes")
+            if draw:
+                profile_figure(matrices, results.out / PROFILE, "normalised CFE over runs and team sizes")
             text += f"\n![performance profiles]({PROFILE})\n\n"
     transfer = plans.get("transfer")
     if transfer is not None:
@@ -560,11 +561,11 @@ def replace_block(text: str, block: str, path: Path) -> str:
     return f"{head}{BEGIN}\n{block}{END}{tail}"
 
 
-def render(out: Path, readme: Path | None = None) -> dict[Path, str]:
+def render(out: Path, readme: Path | None = None, draw: bool = False) -> dict[Path, str]:
     """``{path: text}`` of the report's text files (the page, and the README with its block
-    replaced), computed from the result files; writes the profile figure only."""
+    replaced), computed from the result files; ``draw`` also writes the profile figure."""
     results = load(out)
-    files = {Path(out) / PAGE: page(results)}
+    files = {Path(out) / PAGE: page(results, draw)}
     if readme is not None:
         try:
             text = Path(readme).read_text()
@@ -577,7 +578,7 @@ def render(out: Path, readme: Path | None = None) -> dict[Path, str]:
 
 def write_report(out: Path, readme: Path | None = None) -> list[Path]:
     """Write the report of ``out`` (and the README block); returns the paths written."""
-    files = render(out, readme)
+    files = render(out, readme, draw=True)
     for path, text in files.items():
         write_result_file(path, text)
     return [*files, Path(out) / PROFILE]

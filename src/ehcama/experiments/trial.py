@@ -57,7 +57,13 @@ def result_path(trial_dir: Path) -> Path:
 
 
 def read_result(trial_dir: Path) -> dict[str, Any] | None:
-    """The result of a trial directory, or None when it has none (or an unreadable one)."""
+    """The result of a trial directory, or None when it has none (or an unreadable one).
+
+    Raises:
+        ValueError: the file is valid JSON but not a result (a field missing or of the wrong
+            type, as a bad merge or a hand edit leaves it): one line naming the file and the
+            field, so that the directory is refused as a whole rather than read in part.
+    """
     path = result_path(trial_dir)
     if not path.is_file():
         return None
@@ -65,7 +71,70 @@ def read_result(trial_dir: Path) -> dict[str, Any] | None:
         data = json.loads(path.read_text())
     except (json.JSONDecodeError, OSError):
         return None
-    return data if isinstance(data, dict) and isinstance(data.get("rows"), list) else None
+    if not isinstance(data, dict) or not isinstance(data.get("rows"), list):
+        return None
+    problem = result_problem(data)
+    if problem is not None:
+        raise ValueError(f"{path}: {problem}; nothing was changed: restore the file from version control, "
+                         "or delete the trial directory to train it again")  # fmt: skip
+    return data
+
+
+_INT_FIELDS = ("trained_uavs", "eval_uavs", "seed", "train_episodes", "eval_episodes")
+
+
+def _number(value: Any) -> bool:
+    return isinstance(value, int | float) and not isinstance(value, bool)
+
+
+def row_problem(row: Any, where: str) -> str | None:
+    """What is wrong with one row of a result (None: nothing): every field of ``ROW_FIELDS``,
+    the method a string, the team sizes, seed and episode counts whole numbers, the metrics and
+    wall times numbers; ``per_episode``, where present, one list of numbers per metric with one
+    value per evaluation episode."""
+    if not isinstance(row, dict):
+        return f"{where} is not an object"
+    for name in ROW_FIELDS:
+        if name not in row:
+            return f"{where} lacks the field {name!r}"
+        value = row[name]
+        ok = (isinstance(value, str) if name == "method" else
+              (_number(value) and float(value).is_integer()) if name in _INT_FIELDS else _number(value))  # fmt: skip
+        if not ok:
+            kind = "a string" if name == "method" else "a whole number" if name in _INT_FIELDS else "a number"
+            return f"{where}: the field {name!r} must be {kind}, got {value!r}"
+    per_episode = row.get("per_episode")
+    if per_episode is not None:
+        if not isinstance(per_episode, dict):
+            return f"{where}: the field 'per_episode' must be an object of metric lists"
+        for m in METRICS:
+            values = per_episode.get(m)
+            if not isinstance(values, list) or not all(_number(v) for v in values):
+                return f"{where}: per_episode[{m!r}] must be a list of numbers"
+            if len(values) != int(row["eval_episodes"]):
+                return f"{where}: per_episode[{m!r}] holds {len(values)} values for {int(row['eval_episodes'])} episodes"
+    return None
+
+
+def result_problem(data: dict[str, Any]) -> str | None:
+    """What is wrong with a result (None: nothing): its rows (:func:`row_problem`) and its
+    learning curve (every field of ``CURVE_FIELDS``, numbers but the method)."""
+    for i, row in enumerate(data["rows"]):
+        problem = row_problem(row, f"rows[{i}]")
+        if problem is not None:
+            return problem
+    curve = data.get("curve", [])
+    if not isinstance(curve, list):
+        return "the field 'curve' must be a list"
+    for i, point in enumerate(curve):
+        if not isinstance(point, dict):
+            return f"curve[{i}] is not an object"
+        for name in CURVE_FIELDS:
+            if name not in point:
+                return f"curve[{i}] lacks the field {name!r}"
+            if not (isinstance(point[name], str) if name == "method" else _number(point[name])):
+                return f"curve[{i}]: the field {name!r} must be {'a string' if name == 'method' else 'a number'}, got {point[name]!r}"
+    return None
 
 
 def is_finished(spec: TrialSpec, trial_dir: Path) -> bool:
