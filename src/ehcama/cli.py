@@ -398,22 +398,31 @@ def plot(directory: Path) -> None:
 @click.argument("directory", type=click.Path(path_type=Path))
 @click.option("--readme", default=None, type=click.Path(path_type=Path),
               help="Also rewrite this file's generated block (between the report's two marker lines).")
+@click.option("--compare", "compared", multiple=True, metavar="NAME=DIR",
+              help="Also compare EHCAMA with the runs of another experiment directory, named NAME (e.g. a --set variant); repeatable.")
 @click.option("--check", is_flag=True, help="Write nothing; exit 1 when a page (or the README block) differs from what the result files give.")
-def report(directory: Path, readme: Path | None, check: bool) -> int:
+def report(directory: Path, readme: Path | None, compared: tuple[str, ...], check: bool) -> int:
     """Write the results page (report.md) of an experiment directory from its result files:
     statistics over training runs and the verdict on each of the paper's claims."""
     from ehcama.experiments.report import PAGE, render, write_report
 
     if not directory.is_dir():
         _fail(f"{directory} is not a directory")
+    others: dict[str, Path] = {}
+    for item in compared:
+        name, sep, path = item.partition("=")
+        if not sep or not name or not Path(path).is_dir():
+            _fail(f"--compare takes NAME=DIR with DIR an experiment directory, got {item!r}")
+        others[name] = Path(path)
     if check:
-        stale = [path for path, text in render(directory, readme).items() if not path.is_file() or path.read_text() != text]
+        stale = [path for path, text in render(directory, readme, compare=others).items()
+                 if not path.is_file() or path.read_text() != text]  # fmt: skip
         for path in stale:
             click.echo(f"out of date: {path} (`ehcama report {directory}` rewrites it)")
         if not stale:
             click.echo(f"up to date: {directory / PAGE}" + (f" and {readme}" if readme else ""))
         return 1 if stale else 0
-    for path in write_report(directory, readme):
+    for path in write_report(directory, readme, compare=others):
         click.echo(f"wrote {path}")
     return 0
 

@@ -20,6 +20,7 @@ side of 0.5, **disagrees** when the interval of one of them is wholly on the oth
 
 from __future__ import annotations
 
+import json
 from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -27,7 +28,7 @@ from typing import Any
 
 import numpy as np
 
-from ehcama.experiments.plan import EXPERIMENTS, ExperimentPlan, make_plan, merge_plans
+from ehcama.experiments.plan import EXPERIMENTS, ExperimentPlan, TrialSpec, make_plan, merge_plans
 from ehcama.experiments.references import reference_label, reference_rows
 from ehcama.experiments.results import (
     RunKey,
@@ -85,12 +86,27 @@ def recorded_plan(out: Path, experiment: str) -> ExperimentPlan | None:
                          overrides=dict(recorded.get("overrides") or {}) or None, strict=False)  # fmt: skip
     except (KeyError, TypeError, ValueError) as exc:
         raise ValueError(f"{Path(out) / (experiment + '.json')}: its plan cannot be rebuilt ({exc})") from None
+    keep = [str(k) for k in recorded["trials"]]
     merged = merge_plans(recorded, base)
-    if merged is None:
-        raise ValueError(f"{Path(out) / (experiment + '.json')}: its trials are not those its plan makes with this version")
-    keep = {str(k) for k in recorded["trials"]}
+    if merged is not None:
+        trials = tuple(t for t in merged.trials if t.key in set(keep))
+    else:  # a record written before records kept their --set overrides: the trials say what they are
+        trials = tuple(_recorded_spec(Path(out), experiment, key) for key in keep)
+        merged = base
     return ExperimentPlan(merged.experiment, merged.preset, merged.methods, merged.uavs, merged.large, merged.seeds,
-                          merged.transfer_from, tuple(t for t in merged.trials if t.key in keep), merged.overrides)  # fmt: skip
+                          merged.transfer_from, trials, merged.overrides)  # fmt: skip
+
+
+def _recorded_spec(out: Path, experiment: str, key: str) -> TrialSpec:
+    """The spec a trial directory says it finished (``spec.json``), which must have the key."""
+    path = out / "trials" / key / "spec.json"
+    try:
+        spec = TrialSpec.from_dict(json.loads(path.read_text()))
+    except (OSError, ValueError, KeyError, TypeError) as exc:
+        raise ValueError(f"{out / (experiment + '.json')}: its trial {key} cannot be read back from {path} ({exc})") from None
+    if spec.key != key:
+        raise ValueError(f"{path}: the spec's key is {spec.key}, the record's {key}")
+    return spec
 
 
 @dataclass
@@ -268,6 +284,33 @@ def claims(results: Results) -> list[Claim]:
         out.append(Claim("Ablation: EHCAMA > Variant B > DHCAMA, and Variant A below EHCAMA",
                          f"at N = {n}, P(EHCAMA > Variant B), P(Variant B > DHCAMA) and P(EHCAMA > Variant A) on the final "
                          "evaluation's CFE", [(f"N = {n}", cs)] if cs else []))  # fmt: skip
+    return out
+
+
+def with_variants(results: Results, variants: dict[str, Results]) -> Results:
+    """``results`` with the runs of other directories added as methods ``"<method> (<name>)"``
+    (their reference policies left out: the same seed and N give the same episodes, so the
+    directory's own references stand for them)."""
+    groups = dict(results.groups)
+    for name, other in variants.items():
+        for (m, t, n), runs in other.groups.items():
+            if m not in (RANDOM, HEURISTIC):
+                groups[(f"{m} ({name})", t, n)] = runs
+    return Results(results.out, results.plans, groups, results.missing)
+
+
+def variant_findings(results: Results, variants: dict[str, Results]) -> list[Claim]:
+    """EHCAMA of this directory against every method of each other directory (``--compare``),
+    at the N both trained at, on CFE and return."""
+    merged = with_variants(results, variants)
+    out = []
+    for name, other in variants.items():
+        for (m, _t, n) in sorted(k for k in other.groups if k[1] == k[2] and k[0] not in (RANDOM, HEURISTIC)):
+            for metric in ("cfe", "return"):
+                c = compare(merged, "ehcama", f"{m} ({name})", metric, n)
+                if c is not None:
+                    out.append(Claim(f"EHCAMA above {m} ({name}) on {metric} (N = {n})",
+                                     f"P(EHCAMA > {m} of {other.out.name}) on {metric}", [(f"N = {n}", [c])]))  # fmt: skip
     return out
 
 
@@ -477,8 +520,9 @@ def headline(results: Results, link: str | None = None) -> str:
     return text
 
 
-def page(results: Results, draw: bool = True) -> str:
-    """The whole results page; ``draw`` also writes its profile figure beside it."""
+def page(results: Results, draw: bool = True, variants: dict[str, Results] | None = None) -> str:
+    """The whole results page; ``draw`` also writes its profile figure beside it; ``variants``:
+    other directories whose runs EHCAMA is compared with (``--compare``)."""
     ns = results.native_ns()
     plans = results.plans
     preset = next(iter(plans.values())).preset
@@ -545,7 +589,7 @@ def page(results: Results, draw: bool = True) -> str:
                             f"{interval_cell(_mean(runs, 'return'), len(runs), 1)} |")  # fmt: skip
         text += head + "\n".join(body) + "\n\n![ablation](ablation.png)\n\n"
     text += "## The paper's claims\n\n" + "".join(_claim_lines(c) for c in claims(results))
-    extra = findings(results)
+    extra = findings(results) + variant_findings(results, variants or {})
     if extra:
         text += "## Beyond the paper's claims\n\nThe same rule, for comparisons the paper does not make.\n\n"
         text += "".join(_claim_lines(c) for c in extra)
@@ -561,11 +605,14 @@ def replace_block(text: str, block: str, path: Path) -> str:
     return f"{head}{BEGIN}\n{block}{END}{tail}"
 
 
-def render(out: Path, readme: Path | None = None, draw: bool = False) -> dict[Path, str]:
+def render(out: Path, readme: Path | None = None, draw: bool = False,
+           compare: dict[str, Path] | None = None) -> dict[Path, str]:  # fmt: skip
     """``{path: text}`` of the report's text files (the page, and the README with its block
-    replaced), computed from the result files; ``draw`` also writes the profile figure."""
+    replaced), computed from the result files; ``draw`` also writes the profile figure;
+    ``compare``: ``{name: directory}`` of runs to compare EHCAMA with (a variant's config)."""
     results = load(out)
-    files = {Path(out) / PAGE: page(results, draw)}
+    variants = {name: load(path) for name, path in (compare or {}).items()}
+    files = {Path(out) / PAGE: page(results, draw, variants)}
     if readme is not None:
         try:
             text = Path(readme).read_text()
@@ -576,9 +623,9 @@ def render(out: Path, readme: Path | None = None, draw: bool = False) -> dict[Pa
     return files
 
 
-def write_report(out: Path, readme: Path | None = None) -> list[Path]:
+def write_report(out: Path, readme: Path | None = None, compare: dict[str, Path] | None = None) -> list[Path]:
     """Write the report of ``out`` (and the README block); returns the paths written."""
-    files = render(out, readme, draw=True)
+    files = render(out, readme, draw=True, compare=compare)
     for path, text in files.items():
         write_result_file(path, text)
     return [*files, Path(out) / PROFILE]
