@@ -74,7 +74,9 @@ napoleon_use_ivar = True
 # The optional adapters' libraries (``ehcama[benchmarl]``, ``ehcama[ray]``): mocked only where
 # they are not installed, so that the API pages build from the ``docs`` extra alone.
 autodoc_mock_imports = [
-    name for name in ("ray", "benchmarl", "torchrl", "tensordict", "pettingzoo") if importlib.util.find_spec(name) is None
+    name
+    for name in ("ray", "benchmarl", "torchrl", "tensordict", "pettingzoo")
+    if importlib.util.find_spec(name) is None
 ]
 
 html_theme = "furo"
@@ -88,7 +90,9 @@ html_static_path: list[str] = []
 # the build, and an entry whose text has changed since is a no-op.
 DOCSTRING_FIXES = {
     # an inline literal followed by "(" is not closed for docutils
-    "ehcama.experiments.results": [("``ablation_curves.csv``(ablation only)", "``ablation_curves.csv`` (ablation only)")],
+    "ehcama.experiments.results": [
+        ("``ablation_curves.csv``(ablation only)", "``ablation_curves.csv`` (ablation only)")
+    ],
     # a one-line entry after a definition-list item ends the list without a blank line
     "ehcama.experiments.report": [("\n``report_profile.png`` ", "\n\n``report_profile.png`` ")],
 }

@@ -106,7 +106,9 @@ _python = PythonEvaluator()
 
 def code_blocks(document: Document):
     """Sybil parser: the page's python and bash fences, each with the evaluator of the rule."""
-    lexer = FencedCodeBlockLexer(language=r"[^\n]*", mapping={"language": "language", "source": "source"})
+    lexer = FencedCodeBlockLexer(
+        language=r"[^\n]*", mapping={"language": "language", "source": "source"}
+    )
     for region in lexer(document):
         language = region.lexemes["language"].strip()
         if language not in RUN:
@@ -124,7 +126,11 @@ def code_blocks(document: Document):
 def runnable(page: Path) -> set[str]:
     """The languages of the blocks of ``page`` that run."""
     document = Document.parse(str(page), code_blocks)
-    return {example.region.lexemes["language"] for example in document if example.region.evaluator is not check_syntax}
+    return {
+        example.region.lexemes["language"]
+        for example in document
+        if example.region.evaluator is not check_syntax
+    }
 
 
 def _param(page: Path):
@@ -161,7 +167,9 @@ def test_the_rule_finds_the_blocks_it_names(tmp_path):
         "```text\nnot code\n```\n\n````{code-block} python\nignored = True\n````\n\n```python\nassert x == 1\n```\n"
     )
     document = Document.parse(str(page), code_blocks)
-    found = [(e.region.lexemes["language"], e.region.evaluator is check_syntax, e.line) for e in document]
+    found = [
+        (e.region.lexemes["language"], e.region.evaluator is check_syntax, e.line) for e in document
+    ]
     assert found == [("python", False, 1), ("bash", True, 5), ("python", False, 18)]
     document.namespace["__workdir__"] = tmp_path
     for example in document:
@@ -183,7 +191,10 @@ def test_the_site_builds_with_warnings_fatal(tmp_path):
     shutil.copytree(DOCS, source, ignore=shutil.ignore_patterns("_build", "_autosummary"))
     for name in INCLUDED_FROM_ROOT:
         shutil.copy2(ROOT / name, tmp_path / name)
-    env = {**os.environ, "PYTHONPATH": os.pathsep.join([str(ROOT / "src"), os.environ.get("PYTHONPATH", "")])}
+    env = {
+        **os.environ,
+        "PYTHONPATH": os.pathsep.join([str(ROOT / "src"), os.environ.get("PYTHONPATH", "")]),
+    }
     done = subprocess.run(
         [sys.executable, "-m", "sphinx", "-W", "--keep-going", "-b", "html", "-d", str(tmp_path / "doctrees"), str(source),
          str(tmp_path / "html")],

@@ -59,12 +59,16 @@ def test_the_wheel_installs_into_a_fresh_environment_and_trains(tmp_path):
     assert sdist.stat().st_size > 0
 
     in_wheel = {name for name in zipfile.ZipFile(wheel).namelist() if name.endswith(".py")}
-    in_source = {p.relative_to(ROOT / "src").as_posix() for p in (ROOT / "src" / "ehcama").rglob("*.py")}
+    in_source = {
+        p.relative_to(ROOT / "src").as_posix() for p in (ROOT / "src" / "ehcama").rglob("*.py")
+    }
     assert in_source <= in_wheel, f"modules missing from the wheel: {sorted(in_source - in_wheel)}"
     assert any(name.endswith("licenses/LICENSE") for name in zipfile.ZipFile(wheel).namelist())
 
     venv = tmp_path / "venv"
-    subprocess.run([sys.executable, "-m", "venv", "--without-pip", str(venv)], check=True, timeout=120)
+    subprocess.run(
+        [sys.executable, "-m", "venv", "--without-pip", str(venv)], check=True, timeout=120
+    )
     bin_dir = venv / ("Scripts" if os.name == "nt" else "bin")
     python = bin_dir / "python"
     purelib = subprocess.run([str(python), "-c", "import sysconfig; print(sysconfig.get_paths()['purelib'])"],
@@ -82,18 +86,36 @@ def test_the_wheel_installs_into_a_fresh_environment_and_trains(tmp_path):
     env["PATH"] = os.pathsep.join([str(bin_dir), env.get("PATH", "")])
 
     def run(*args: str, timeout: float = 300) -> str:
-        done = subprocess.run(list(args), cwd=work, env=env, capture_output=True, text=True, timeout=timeout)
-        assert done.returncode == 0, f"{args}: exit {done.returncode}\n{(done.stdout + done.stderr)[-4000:]}"
+        done = subprocess.run(
+            list(args), cwd=work, env=env, capture_output=True, text=True, timeout=timeout
+        )
+        assert done.returncode == 0, (
+            f"{args}: exit {done.returncode}\n{(done.stdout + done.stderr)[-4000:]}"
+        )
         return done.stdout
 
-    where = run(str(python), "-c", "import ehcama, importlib.metadata as m; print(ehcama.__file__); print(m.version('ehcama'))")
+    where = run(
+        str(python),
+        "-c",
+        "import ehcama, importlib.metadata as m; print(ehcama.__file__); print(m.version('ehcama'))",
+    )
     module_file, version = where.split()
-    assert Path(module_file).resolve().is_relative_to(venv.resolve()), f"ehcama imported from {module_file}, not the wheel"
+    assert Path(module_file).resolve().is_relative_to(venv.resolve()), (
+        f"ehcama imported from {module_file}, not the wheel"
+    )
     ehcama = str(bin_dir / "ehcama")
     assert run(ehcama, "--version").strip() == f"ehcama, version {version}"
     methods = run(ehcama, "methods")
     assert all(name in methods for name in ("ehcama", "dhcama", "sac", "maddpg", "variant-b"))
     out = run(ehcama, "train", "--preset", "smoke", "--out", str(work / "run"), "--no-progress")
     assert "run directory:" in out
-    for name in ("config.json", "eval.json", "eval.md", "metrics.csv", "policy.pt", "checkpoints/last.pt", "learning_curve.png"):
+    for name in (
+        "config.json",
+        "eval.json",
+        "eval.md",
+        "metrics.csv",
+        "policy.pt",
+        "checkpoints/last.pt",
+        "learning_curve.png",
+    ):
         assert (work / "run" / name).is_file(), name
