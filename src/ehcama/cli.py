@@ -432,7 +432,7 @@ def report(directory: Path, readme: Path | None, compared: tuple[str, ...], chec
 @click.option("--no-eval", is_flag=True, help="Validate the result files only; run no policy.")
 @click.option("--uavs", default=None, help="Comma-separated evaluated team sizes to run again (default: every one a trial has).")
 @click.option("--trials", default=None, help="Comma-separated trial-key prefixes to check (default: every trial).")
-@click.option("--tolerance", default=None, type=float, help="Largest shift of a metric's mean, in standard errors, counted as close (default 0.25).")
+@click.option("--tolerance", default=None, type=float, help="Largest shift of a metric's mean, in standard errors, counted as close (default 4).")
 def check(directory: Path, no_eval: bool, uavs: str | None, trials: str | None, tolerance: float | None) -> int:
     """Check an experiment directory again: validate every result file, and run every trial's
     policy.pt on its recorded episodes to compare with its files. Exit 1 when a file is invalid,

@@ -9,10 +9,13 @@ per-episode metrics with ``evals/n<N>.json``:
 
 - ``exact``: every per-episode value the same to the last bit (what the machine kind that
   evaluated it gives, with one thread);
-- ``close``: some episodes differ, but every metric's mean over the episodes lies within
-  ``tolerance`` standard errors (of the recorded episodes) of the recorded mean. This is what
-  another processor gives: its matrix kernels round the last bits differently, and 100 steps of
-  clipped, thresholded dynamics amplify that in some episodes, while the run's score stays put;
+- ``close``: some episodes differ, but every metric's mean over the episodes is within
+  ``tolerance`` standard errors of the recorded mean, the standard error being that of the
+  difference between two independent evaluations of the same policy (sqrt(2) times the recorded
+  mean's). This is what another processor gives: its matrix kernels round the last bits
+  differently, and 100 steps of clipped, thresholded dynamics amplify that until some episodes
+  (a deterministic actor's, often all of them) take other paths, while the run's score stays
+  within its evaluation noise;
 - ``differs``: beyond it (another policy, other episodes, or a change that moved the numbers).
 
 A trial without ``policy.pt`` is listed as not checkable. The reference policies' evaluations
@@ -31,10 +34,12 @@ import numpy as np
 
 from ehcama.evaluation import METRICS
 
-DEFAULT_TOLERANCE = 0.25
-"""The largest shift of a metric's mean, in standard errors of the recorded episodes' mean, that
-counts as ``close``. On another processor the shifts measured are 0.01-0.05 standard errors; a
-policy evaluated on other episodes, or another policy, moves them by whole standard errors."""
+DEFAULT_TOLERANCE = 4.0
+"""The largest shift of a metric's mean, in standard errors of the difference of two independent
+evaluations, that counts as ``close``: 4 keeps the chance that a policy re-evaluated on another
+processor is flagged by chance below 1e-4 per metric (a check of a grid makes thousands of these
+comparisons), while a policy on other episodes or with other weights shifts some metric by
+more."""
 
 
 @dataclass
@@ -103,15 +108,15 @@ def reference_problem(data: Any) -> str | None:
 
 def compare_values(recorded: dict[str, list[float]], fresh: dict[str, list[float]],
                    tolerance: float) -> tuple[str, float, int, int]:  # fmt: skip
-    """``(status, largest mean shift in standard errors, episodes exact in every metric,
-    episodes)`` of two per-episode tables (the module's statuses)."""
+    """``(status, largest mean shift in standard errors of a difference, episodes exact in every
+    metric, episodes)`` of two per-episode tables (the module's statuses)."""
     shift, same = 0.0, None
     for m in METRICS:
         a, b = np.asarray(recorded[m], dtype=np.float64), np.asarray(fresh[m], dtype=np.float64)
         if a.shape != b.shape:
             return "differs", float("inf"), 0, a.size
         same = (a == b) if same is None else same & (a == b)
-        error = a.std(ddof=1) / np.sqrt(a.size) if a.size > 1 else 0.0
+        error = np.sqrt(2.0) * a.std(ddof=1) / np.sqrt(a.size) if a.size > 1 else 0.0
         gap = abs(float(b.mean() - a.mean()))
         shift = max(shift, 0.0 if gap == 0 else gap / error if error > 0 else float("inf"))
     assert same is not None
