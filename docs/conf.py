@@ -50,6 +50,7 @@ include_patterns = [
     "howto/*.md",
     "api/*.md",
     "api/_autosummary/*.rst",
+    "results.md",
     "results/converged/report.md",
 ]
 exclude_patterns = ["_build"]
@@ -83,30 +84,3 @@ html_theme = "furo"
 html_title = f"ehcama {release}"
 html_static_path: list[str] = []
 
-
-# Docstring markup fixed at build time, in modules that are not edited from the docs side: each
-# entry is (module, the text as written, the text rendered), matched exactly (across lines too).
-# Narrow on purpose: one module, one exact string, so that any other markup problem still fails
-# the build, and an entry whose text has changed since is a no-op.
-DOCSTRING_FIXES = {
-    # an inline literal followed by "(" is not closed for docutils
-    "ehcama.experiments.results": [
-        ("``ablation_curves.csv``(ablation only)", "``ablation_curves.csv`` (ablation only)")
-    ],
-    # a one-line entry after a definition-list item ends the list without a blank line
-    "ehcama.experiments.report": [("\n``report_profile.png`` ", "\n\n``report_profile.png`` ")],
-}
-
-
-def _fix_docstring(app, what, name, obj, options, lines):  # noqa: ARG001 - Sphinx's signature
-    fixes = DOCSTRING_FIXES.get(name)
-    if not fixes:
-        return
-    text = "\n".join(lines)
-    for old, new in fixes:
-        text = text.replace(old, new)
-    lines[:] = text.split("\n")
-
-
-def setup(app):
-    app.connect("autodoc-process-docstring", _fix_docstring)

@@ -11,7 +11,9 @@ from ehcama.cli import main
 from ehcama.experiments.report import BEGIN, END, Claim, Comparison, render, replace_block, verdict
 
 ROOT = Path(__file__).resolve().parent.parent
-COMMITTED = ("docs/results/converged",)
+COMMITTED = {"docs/results/converged": {"absolute": "docs/results/converged-absolute",
+                                        "sac-12800": "docs/results/converged-sac-wall"}}
+"""The committed reports and the directories each compares EHCAMA with (docs/results.md gives the command)."""
 
 
 @pytest.mark.slow
@@ -21,8 +23,9 @@ def test_the_committed_pages_are_regenerated_exactly(directory, monkeypatch):
     trials and reference evaluations: any difference fails, with the command that mends it."""
     monkeypatch.chdir(ROOT)
     readme = Path("README.md") if directory == "docs/results/converged" else None
-    for path, text in render(Path(directory), readme).items():
-        assert path.read_text() == text, f"{path} is out of date: run `ehcama report {directory} --readme README.md`"
+    compare = {name: Path(d) for name, d in COMMITTED[directory].items()}
+    for path, text in render(Path(directory), readme, compare=compare).items():
+        assert path.read_text() == text, f"{path} is out of date: run the command of docs/results.md"
 
 
 def _c(low: float, high: float, point: float | None = None) -> Comparison:

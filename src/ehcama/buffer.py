@@ -1,4 +1,4 @@
-"""Replay storage for graph experiences and recurrent hidden states (SPEC section 2).
+"""Replay storage for graph experiences and recurrent hidden states (the paper's Section 4).
 
 Each timeslot stands for ``(s, A^O, A^C, a, r, s', A'^O, A'^C, h, h')`` of all UAVs of one
 environment. The storage is episode-structured so that nothing is stored twice:
@@ -7,7 +7,7 @@ environment. The storage is episode-structured so that nothing is stored twice:
   and ``T`` action and reward rows. Row ``t + 1`` is the successor of row ``t``, so
   ``s'[t] = s[t + 1]`` and ``h'[t] = h[t + 1]`` exactly; row ``T`` (or ``L`` for an episode cut at
   ``L < T``) holds the terminal observation and hidden state that the env reports on ``done``.
-* PoI positions are static within an episode (SPEC section 1), so ``poi`` is stored once per slot,
+* PoI positions are static within an episode (the paper's Section 5.1), so ``poi`` is stored once per slot,
   from the episode's first observation; later observations' ``poi`` are not read.
 * Adjacencies are stored as packed bits (8 edges per byte), hidden states in ``hidden_dtype``
   (float16 by default: GRU hidden states lie in (-1, 1), where float16's rounding error is at most
@@ -236,7 +236,7 @@ class GraphReplayBuffer:
 
         Args:
             obs: first observations, batch ``num_envs``.
-            hidden: ``{name: (B, N, H)}`` initial hidden states (zeros in SPEC section 2).
+            hidden: ``{name: (B, N, H)}`` initial hidden states (zeros in the paper's Section 4).
         """
         B = self.num_envs
         self._check_obs("obs", obs, B)

@@ -1,6 +1,6 @@
 """Typed training configuration and its presets: the single source of truth for every default.
 
-``TrainConfig()`` holds the paper's numbers (Section 5.2, SPEC section 2). The presets scale
+``TrainConfig()`` holds the paper's numbers (Section 5.2, the paper's Section 4). The presets scale
 the same configuration to a budget:
 
 - ``paper``: the paper to the letter, ``TrainConfig()`` itself (100K training episodes, d = 256,
@@ -61,7 +61,7 @@ class TrainConfig:
     invariant; the UAV's own state stays absolute; ``quick`` and ``smoke`` turn it on, it learns
     much faster there). False: the paper's absolute local states (position / area)."""
     log_std_bound: LogStdBound = "clamp"
-    """How the Gaussian actor bounds ``log sigma`` to [-5, 2]: "clamp" (SPEC's "clamped"; zero
+    """How the Gaussian actor bounds ``log sigma`` to [-5, 2]: "clamp" (the paper's "clamped"; zero
     gradient outside) or "tanh" (a smooth rescale whose gradient never vanishes; ``quick``)."""
     lr: float = 1e-3
     """Adam learning rate of the actor, the critics and the temperature (paper: 1e-3)."""

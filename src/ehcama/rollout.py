@@ -1,6 +1,6 @@
 """On-policy rollout storage: the last ``rollout_length`` timeslots of every collection env.
 
-The on-policy counterpart of :mod:`ehcama.buffer` (Variant B, SPEC section 3). Each timeslot
+The on-policy counterpart of :mod:`ehcama.buffer` (Variant B, the paper's Table 1). Each timeslot
 keeps ``(s, h, a, u, r, done, s', h')`` of all UAVs of every env (``u`` the pre-tanh sample of
 the action ``a = tanh(u)``, so that the update recomputes its exact density), where ``h`` holds the hidden
 states (actor and critics) that the step was taken with and ``s'``, ``h'`` what follows it

@@ -1,4 +1,4 @@
-"""Learners and the method registry (SPEC sections 2 and 3)."""
+"""Learners and the method registry (the paper's Section 4 and Table 1)."""
 
 from __future__ import annotations
 

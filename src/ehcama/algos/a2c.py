@@ -1,4 +1,4 @@
-"""On-policy advantage actor-critic (Variant B of Table 1, SPEC section 3).
+"""On-policy advantage actor-critic (Variant B of Table 1, the paper's Table 1).
 
 The same backbone as EHCAMA (HGAT over the observation graph, communication layer, GRU) and its
 squashed-Gaussian actor, with a **state-value** critic ``V(o, m, h^V)`` on the same backbone

@@ -116,7 +116,7 @@ class Learner(nn.Module):
         """Exploratory actions for collection, and every network's next hidden state.
 
         The critics are run on the taken action too, so that their hidden states ``h^Q`` can
-        be stored with the timeslot (SPEC section 2).
+        be stored with the timeslot (the paper's Section 4).
         """
         action, _, h_actor = self.actor.act(obs, hidden["actor"], deterministic=False, generator=generator)
         action = self.explore(action, generator)

@@ -1,4 +1,4 @@
-"""DDPG-style deterministic off-policy learning (DHCAMA, DDPG, HAMA): SPEC section 3.
+"""DDPG-style deterministic off-policy learning (DHCAMA, DDPG, HAMA): the paper's Table 1.
 
 The same networks as any spec, with a deterministic tanh actor ``mu`` and ONE critic: this is
 DDPG, not TD3 (no twin critics, no target-policy smoothing, no delayed actor updates).

@@ -1,4 +1,4 @@
-"""MADDPG: DDPG-style learning with one actor and one centralised critic per UAV (SPEC section 3).
+"""MADDPG: DDPG-style learning with one actor and one centralised critic per UAV (the paper's Table 1).
 
 The networks are the DDPG baseline's (flat MLPs, no recurrence), but without parameter sharing:
 UAV i has its own actor ``mu_i(o_i)`` and its own critic ``Q_i(o_1..o_N, a_1..a_N)`` on the

@@ -1,4 +1,4 @@
-"""Maximum-entropy off-policy learning (EHCAMA, Variant A, SAC): SPEC section 2.
+"""Maximum-entropy off-policy learning (EHCAMA, Variant A, SAC): the paper's Section 4.
 
 - Soft value ``V = min_c Q_c(o, m, a, h^Qc) - alpha * log pi(a | o, m, h^pi)``.
 - Critic loss: for each twin critic, the mean over UAVs and timeslots of ``(y - Q_c)^2`` with

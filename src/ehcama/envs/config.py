@@ -1,4 +1,4 @@
-"""Typed configuration of the reconnaissance environment (SPEC section 1)."""
+"""Typed configuration of the reconnaissance environment (the paper's Section 5.1)."""
 
 from __future__ import annotations
 

@@ -35,7 +35,7 @@ class _LazyFlat:
 class ReconObs:
     """Observations of a batch of environments, batch first.
 
-    Graph form (SPEC section 1, K = 2 entity groups: UAVs and PoIs):
+    Graph form (the paper's Section 4.1, K = 2 entity groups: UAVs and PoIs):
 
     Attributes:
         uav: ``(B, N, 4)`` float, local state of each UAV: position / area, velocity / v_max.

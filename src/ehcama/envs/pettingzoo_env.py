@@ -45,7 +45,7 @@ class ReconParallelEnv(ParallelEnv):
             entity arrays are global: a decentralised policy must use only the entries its
             mask rows select (that is what the graph-attention networks do).
 
-    Rewards are the per-UAV rewards of SPEC section 1. Each step's info holds the agent's
+    Rewards are the per-UAV rewards of the paper's Section 5.1. Each step's info holds the agent's
     ``energy`` and ``penalty``; on the last step also ``episode``, the episode metrics
     (coverage, fairness, energy, cfe, return) as floats, the same for every agent.
 

@@ -1,4 +1,4 @@
-"""The batched cooperative-reconnaissance environment (SPEC section 1).
+"""The batched cooperative-reconnaissance environment (the paper's Section 5.1).
 
 Everything is batch first: ``B`` environments of ``N`` UAVs and ``n`` PoIs, all tensors on the
 device fixed at construction. No Python loop runs over environments, UAVs or PoIs; the only loop
@@ -190,7 +190,7 @@ class StepResult(NamedTuple):
 
 
 class ReconEnv:
-    """Batched UAV cooperative reconnaissance (the paper's Section 5.1, SPEC section 1).
+    """Batched UAV cooperative reconnaissance (the paper's Section 5.1).
 
     Args:
         config: the scenario; ``ReconConfig()`` (the paper's) when None.
@@ -535,7 +535,7 @@ class ReconEnv:
         return (uav, obs_uav, obs_poi, comm, flat), d_uu, d_up
 
     def _score(self, comm: Tensor, cover_mask: Tensor, energy: Tensor, penalty: Tensor) -> tuple[Tensor, Tensor, Tensor]:
-        """The reward ``(B, N)`` of SPEC section 1, the coverage ``(B, N, n)`` as float 0/1, and
+        """The reward ``(B, N)`` of the paper's Section 5.1, the coverage ``(B, N, n)`` as float 0/1, and
         whether the sharing groups are exact (always, except in a compiled step; see ``step``).
 
         ``comm`` and ``cover_mask`` are the masks of :func:`_within` (bool, or uint8 in a graph

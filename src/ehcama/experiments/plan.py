@@ -1,4 +1,4 @@
-"""The paper's experiments (SPEC section 4) as grids of trials.
+"""The paper's experiments (the paper's Section 5) as grids of trials.
 
 A *trial* is one training run (method, team size N, seed, resolved :class:`TrainConfig`) plus the
 team sizes it is evaluated at. Its key is derived from the training config, so two experiments

@@ -3,11 +3,11 @@
 ``ehcama report DIR`` reads the trials and reference-policy evaluations that the experiments
 (scalability, transfer, ablation) recorded in ``DIR`` and writes
 
-``report.md``          the results page: Fig. 4 as tables over training runs, the aggregate over
-                       team sizes, transfer, the ablation, and each paper claim's verdict by the
-                       rule stated on the page
-``report_profile.png`` performance profiles of the normalised CFE over all runs and team sizes
-``report_time.png``    the periodic evaluations' return against training wall time
+- ``report.md``: the results page: Fig. 4 as tables over training runs, the aggregate over team
+  sizes, transfer, the ablation, the time to a score, and each paper claim's verdict by the rule
+  stated on the page;
+- ``report_profile.png``: performance profiles of the normalised CFE over all runs and team sizes;
+- ``report_time.png``: the periodic evaluations' return against training wall time;
 
 and, with ``--readme FILE``, the headline block of ``FILE`` between :data:`BEGIN` and
 :data:`END`. Nothing in them is typed by hand: ``tests/test_report.py`` regenerates the committed

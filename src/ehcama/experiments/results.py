@@ -5,7 +5,7 @@
 ``<experiment>.md``    means over seeds with 95% bootstrap intervals, and CFE as a method x N table (scalability, transfer);
                        the reference policies (random, heuristic) on the same episodes beside them
                        (:mod:`.references`)
-``ablation_curves.csv``(ablation only) CFE and the other metrics of the periodic evaluations
+``ablation_curves.csv`` (ablation only) CFE and the other metrics of the periodic evaluations
                        against training episodes, per method and seed
 ``marl_eval.json``     every evaluation in marl-eval's format (environment -> task -> algorithm
                        -> seed -> step), to pool with other BenchMARL / marl-eval studies; one

@@ -144,7 +144,7 @@ class SquashedGaussianHead(nn.Module):
 
     ``log sigma`` is bounded to ``[log_std_min, log_std_max]`` in one of two ways:
 
-    - ``bound="clamp"``: ``clamp(raw, min, max)``, SPEC section 2's "clamped" (the paper preset);
+    - ``bound="clamp"``: ``clamp(raw, min, max)``, the paper's "clamped" (the paper preset);
       the gradient is zero outside the bounds.
     - ``bound="tanh"``: ``min + (max - min) * (tanh(raw) + 1) / 2``, a smooth bound whose
       gradient never vanishes (the SpinningUp / CleanRL SAC choice; the quick preset).

@@ -1,4 +1,4 @@
-"""Hierarchical graph attention (HGAT) and the observation encoders (SPEC section 2).
+"""Hierarchical graph attention (HGAT) and the observation encoders (the paper's Section 4).
 
 Every operation is per agent or an attention over boolean masks, so one set of weights serves any
 number of UAVs N and PoIs n, and the outputs are equivariant to a consistent permutation of the

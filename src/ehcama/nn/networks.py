@@ -182,12 +182,12 @@ class Actor(nn.Module):
 
 
 class Critic(nn.Module):
-    """Per-UAV action value ``Q(o_i, m_i, a_i, h^Q_i)`` (SPEC section 2).
+    """Per-UAV action value ``Q(o_i, m_i, a_i, h^Q_i)`` (the paper's Section 4).
 
     The encoder's features and a separate Linear + ReLU encoding of the UAV's own action are
     concatenated into the recurrent core, followed by a linear layer to a scalar.
 
-    Centralised (MADDPG, SPEC section 3): ``Q_i(o_1..o_N, a_1..a_N)``, one critic per UAV on the
+    Centralised (MADDPG, the paper's Table 1): ``Q_i(o_1..o_N, a_1..a_N)``, one critic per UAV on the
     observations (a centralised :class:`FlatEncoder`) and actions of ALL UAVs; the action
     encoder then reads the joint action ``(a_1, .., a_N)``.
 
