@@ -455,7 +455,8 @@ def test_plot_of_a_directory_without_results_says_so(tmp_path, capsys):
 
 
 def test_a_result_from_elsewhere_is_merged_not_swapped(tmp_path):
-    row = {"method": "ehcama", "trained_uavs": 4, "seed": 0, "eval_episodes": 4}
+    row = {"method": "ehcama", "trained_uavs": 4, "seed": 0, "eval_episodes": 4, "coverage": 0.5, "fairness": 0.5,
+           "energy": 0.5, "return": 1.0, "train_episodes": 16, "train_wall_s": 1.0, "eval_wall_s": 0.1}  # fmt: skip
     store_result(tmp_path, {"key": "k", "rows": [{**row, "eval_uavs": n, "cfe": 0.1} for n in (4, 6, 12)], "curve": []})
     store_result(tmp_path, {"key": "k", "rows": [{**row, "eval_uavs": n, "cfe": 0.2} for n in (4, 24)], "curve": []})
     rows = read_result(tmp_path)["rows"]

@@ -466,7 +466,9 @@ def test_a_trial_held_elsewhere_is_waited_for_and_never_written_twice(tmp_path):
     from ehcama.experiments.trial import read_result, store_result, trial_lock
     from ehcama.locks import DirectoryInUse
 
-    result = {"key": "k", "rows": [{"method": "sac", "eval_uavs": 4, "cfe": 0.5}], "curve": []}
+    row = {"method": "sac", "trained_uavs": 4, "eval_uavs": 4, "seed": 0, "coverage": 0.5, "fairness": 0.5, "energy": 0.5,
+           "cfe": 0.5, "return": 1.0, "train_episodes": 16, "train_wall_s": 1.0, "eval_episodes": 4, "eval_wall_s": 0.1}  # fmt: skip
+    result = {"key": "k", "rows": [row], "curve": []}
     held = trial_lock(tmp_path, wait=0)  # e.g. a worker of a killed driver, still finishing
     with pytest.raises(DirectoryInUse, match="trial directory .* is in use by process"):
         store_result(tmp_path, result, wait=0.3)

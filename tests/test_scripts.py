@@ -15,7 +15,10 @@ ROOT = Path(__file__).resolve().parents[1]
 
 def _trial(path: Path, method: str, seed: int, cfe: list[float], ret: list[float]) -> Path:
     path.mkdir(parents=True)
-    row = {"method": method, "trained_uavs": 20, "eval_uavs": 20, "seed": seed, "per_episode": {"cfe": cfe, "return": ret}}
+    # a whole result row (result.json's schema), its other metrics constant
+    per_episode = {"coverage": [0.5] * len(cfe), "fairness": [0.5] * len(cfe), "energy": [0.5] * len(cfe), "cfe": cfe, "return": ret}
+    row = {"method": method, "trained_uavs": 20, "eval_uavs": 20, "seed": seed, **{m: sum(v) / len(v) for m, v in per_episode.items()},
+           "train_episodes": 16, "train_wall_s": 1.0, "eval_episodes": len(cfe), "eval_wall_s": 0.1, "per_episode": per_episode}  # fmt: skip
     (path / "result.json").write_text(json.dumps({"key": path.name, "rows": [row], "curve": []}))
     return path
 
